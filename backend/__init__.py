@@ -1,0 +1,1 @@
+"""Back end: the gtsam fixed-lag smoother over keyframes."""

@@ -1,0 +1,1 @@
+"""Data loaders. Every loader implements :class:`lvio.datasets.base.Dataset`."""

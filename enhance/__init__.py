@@ -1,0 +1,1 @@
+"""Low-light image enhancement (adaptive gamma, CLAHE and baselines)."""

@@ -1,0 +1,5 @@
+import sys
+
+from lvio.cli import main
+
+sys.exit(main())

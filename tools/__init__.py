@@ -1,0 +1,1 @@
+"""Command implementations and evaluation tools (info, bench, eval, ...)."""
