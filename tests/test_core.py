@@ -87,7 +87,11 @@ def test_config_overrides(tmp_path):
 def test_cli_help_lists_commands(capsys):
     assert main([]) == 0
     out = capsys.readouterr().out
-    assert "info" in out and "bench" in out
+    from lvio.cli import COMMANDS
+
+    assert "bench" in COMMANDS
+    for name in COMMANDS:
+        assert name in out
 
 
 def test_cli_every_command_has_help_with_examples():
