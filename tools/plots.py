@@ -1,0 +1,94 @@
+"""Evaluation plots (matplotlib, headless Agg canvas, no pyplot global state).
+
+Made for print: axis labels with units, a legend, equal axes on the top view, 150 dpi PNG.
+
+- :func:`plot_top_view`: every trajectory (aligned) over the ground truth, x-y plane.
+- :func:`plot_ape_over`: APE (m) against distance travelled (m) or time (s), one line per system.
+- :func:`plot_ape_box`: box plot of the APE of each system.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from lvio.datasets.trajectory import Trajectory
+from lvio.tools.metrics import EvalResult
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+DPI = 150
+_AXES = {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
+
+
+def _figure(w: float = 6.4, h: float = 4.8) -> Figure:
+    fig = Figure(figsize=(w, h), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    return path
+
+
+def plot_top_view(gt: Trajectory, ests: Sequence[Trajectory], names: Sequence[str], path: str | Path,
+                  plane: str = "xy", title: str = "") -> Path:
+    """Ground truth (black, dashed) and each aligned estimate in the ``plane`` projection, equal axes."""
+    a, b = _AXES[plane]
+    fig = _figure()
+    ax = fig.add_subplot()
+    ax.plot(gt.p[:, a], gt.p[:, b], "k--", lw=1.5, label="ground truth")
+    for est, name in zip(ests, names, strict=True):
+        ax.plot(est.p[:, a], est.p[:, b], lw=1.2, label=name)
+    if len(gt):
+        ax.plot(gt.p[0, a], gt.p[0, b], "ko", ms=5, label="start")
+    ax.set_xlabel(f"{plane[0]} [m]")
+    ax.set_ylabel(f"{plane[1]} [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title or f"top view ({plane})")
+    return _save(fig, path)
+
+
+def plot_ape_over(results: Sequence[EvalResult], names: Sequence[str], path: str | Path, x: str = "distance",
+                  title: str = "") -> Path:
+    """APE translation error (m) against ``x`` = ``distance`` (m along ground truth) or ``time`` (s from start)."""
+    if x not in ("distance", "time"):
+        raise ValueError(f"x must be 'distance' or 'time', got {x!r}")
+    fig = _figure(7.0, 3.6)
+    ax = fig.add_subplot()
+    for res, name in zip(results, names, strict=True):
+        xs = res.distance if x == "distance" else res.t - res.t[0]
+        ax.plot(xs, res.ape_errors, lw=1.0, label=f"{name} (RMSE {res.ape['rmse']:.3f} m)")
+    ax.set_xlabel("distance travelled [m]" if x == "distance" else "time [s]")
+    ax.set_ylabel("APE [m]")
+    ax.set_ylim(bottom=0)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title or f"absolute position error over {x}")
+    return _save(fig, path)
+
+
+def plot_ape_box(results: Sequence[EvalResult], names: Sequence[str], path: str | Path, title: str = "") -> Path:
+    """Box plot (median, quartiles, 1.5 IQR whiskers, outliers) of each system's APE (m)."""
+    fig = _figure(max(4.0, 1.2 * len(results) + 2), 4.0)
+    ax = fig.add_subplot()
+    ax.boxplot([np.asarray(r.ape_errors) for r in results], tick_labels=list(names), showfliers=True)
+    ax.set_ylabel("APE [m]")
+    ax.set_ylim(bottom=0)
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.set_title(title or "APE distribution")
+    return _save(fig, path)
+
+
+def plot_evaluation(res: EvalResult, out_dir: str | Path, name: str = "estimate") -> list[Path]:
+    """The three plots of one evaluation into ``out_dir``: top_view.png, ape_time.png, ape_distance.png."""
+    out = Path(out_dir)
+    return [plot_top_view(res.gt, [res.est_aligned], [name], out / "top_view.png"),
+            plot_ape_over([res], [name], out / "ape_time.png", "time"),
+            plot_ape_over([res], [name], out / "ape_distance.png", "distance")]
