@@ -23,6 +23,7 @@ from lvio.errors import LvioError
 
 # name -> (module, function, summary)
 BENCHMARKS: dict[str, tuple[str, str, str]] = {
+    "io": ("lvio.tools.bench_io", "run", "read + decode a VLP-16 + 200 Hz IMU + 30 Hz camera bag"),
     "eval": ("lvio.tools.bench_eval", "run", "APE + RPE of a 20k-pose trajectory, lvio vs evo side by side"),
 }
 
