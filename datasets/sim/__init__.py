@@ -1,0 +1,52 @@
+"""Simulated coal-mine roadway with ground truth (LiDAR + IMU + camera).
+
+    from lvio.datasets.sim import make_sim
+    ds = make_sim("tiny", seed=0, camera=False, overrides=["imu.noiseless=true"])
+    gt = ds.ground_truth()            # T_world_imu at IMU rate
+    for m in ds.read(kinds=["imu", "lidar"]): ...
+"""
+
+from __future__ import annotations
+
+from lvio.datasets.sim.presets import PRESETS, SimConfig, preset_config
+
+from lvio.config import parse_set, update
+from lvio.errors import ConfigError
+
+
+def sim_config(preset: str, seed: int = 0, camera: bool | tuple[int, int, float] = True,
+               overrides: list[str] | None = None) -> SimConfig:
+    """The effective configuration: preset <- camera choice <- ``key=value`` overrides."""
+    cfg = preset_config(preset)
+    cfg.seed = int(seed)
+    if camera is False:
+        cfg.camera.enabled = False
+    elif camera is not True:
+        try:
+            w, h, hz = camera
+        except (TypeError, ValueError):
+            raise ConfigError(f"camera must be True, False or (width, height, hz), got {camera!r}", "camera") from None
+        cfg.camera.width, cfg.camera.height, cfg.camera.rate_hz = int(w), int(h), float(hz)
+    update(cfg, parse_set(overrides))
+    return cfg
+
+
+def make_sim(preset: str, seed: int = 0, camera: bool | tuple[int, int, float] = True,
+             overrides: list[str] | None = None, imu_batch: int = 1, workers: int = 0):
+    """Build a :class:`SimDataset` for a named preset (``tiny``, ``corridor``, ``roadway``).
+
+    ``workers`` > 0 renders scans and frames of ``read()`` in that many processes (same output)."""
+    from lvio.datasets.sim.dataset import SimDataset
+
+    return SimDataset(sim_config(preset, seed, camera, overrides), imu_batch=imu_batch, workers=workers)
+
+
+def __getattr__(name: str):
+    if name == "SimDataset":  # imported lazily (keeps ``import lvio.datasets.sim`` light)
+        from lvio.datasets.sim.dataset import SimDataset
+
+        return SimDataset
+    raise AttributeError(name)
+
+
+__all__ = ["PRESETS", "SimConfig", "SimDataset", "make_sim", "preset_config", "sim_config"]

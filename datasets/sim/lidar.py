@@ -1,0 +1,144 @@
+"""VLP-16 ray casting with per-firing poses (true motion distortion), noise, dropouts, dust.
+
+Geometry (VLP-16 user manual): 16 lasers at -15..+15 deg in 2 deg steps, fired in the order
+-15, 1, -13, 3, ... every 2.304 us; one firing sequence per 0.2 deg of azimuth (1800 per turn at
+10 Hz); the head spins clockwise seen from above. Each ray is cast from the LiDAR pose at its own
+firing time and reported in that instantaneous LiDAR frame, as the sensor does.
+
+Return model: a return is kept with probability p_graze(incidence) * p_power(albedo cos(inc) / r^2);
+range noise N(0, range_sigma); calibrated reflectivity = 100 albedo cos(inc) (+ retro-reflectors
+100-255). Dust: Beer-Lambert free path ~ Exp(extinction) inside each cloud gives a spurious short
+return when it ends before the surface.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from lvio.datasets.sim import materials as mt
+from lvio.datasets.sim.presets import LidarConfig
+from lvio.datasets.sim.roadway import DustCloud, Scene
+from lvio.datasets.sim.trajectory import BodyTrajectory
+
+from lvio.records import LidarScan
+
+ELEVATIONS_DEG = np.array([-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13, -1, 15], float)  # firing order
+RING_OF_LASER = np.argsort(np.argsort(ELEVATIONS_DEG)).astype(np.int16)  # 0 = lowest beam
+FIRING_DT = 2.304e-6  # s between lasers of one sequence
+
+
+def ray_pattern(cfg: LidarConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(unit directions in the LiDAR frame (C*16, 3), time offsets (C*16,), ring (C*16,)), column-major."""
+    period = 1.0 / cfg.rate_hz
+    col = np.arange(cfg.columns)
+    az = np.pi - 2 * np.pi * col / cfg.columns  # start behind the sensor, spin clockwise
+    el = np.radians(ELEVATIONS_DEG)
+    A, E = np.meshgrid(az, el, indexing="ij")
+    d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    t = (col[:, None] * period / cfg.columns + np.arange(16)[None] * FIRING_DT).reshape(-1)
+    ring = np.tile(RING_OF_LASER, cfg.columns)
+    return d, t, ring
+
+
+def _dust_hits(clouds: list[DustCloud], o: np.ndarray, d: np.ndarray, t_hit: np.ndarray,
+               rng: np.random.Generator) -> np.ndarray:
+    """Range of a dust return per ray (inf where the ray reaches the surface)."""
+    out = np.full(len(o), np.inf)
+    for c in clouds:
+        # Ellipsoid in its own axes, scaled to the unit sphere.
+        oc = ((o - c.centre) @ c.axes) / c.radii
+        dc = (d @ c.axes) / c.radii
+        a = (dc * dc).sum(1)
+        b = 2 * (oc * dc).sum(1)
+        cc = (oc * oc).sum(1) - 1.0
+        disc = b * b - 4 * a * cc
+        ok = disc > 0
+        sq = np.sqrt(np.where(ok, disc, 0.0))
+        t0 = np.maximum((-b - sq) / (2 * a), 0.0)
+        t1 = np.minimum((-b + sq) / (2 * a), t_hit)
+        ok &= t1 > t0
+        free = rng.exponential(1.0 / c.extinction, len(o))
+        hit = ok & (free < t1 - t0)
+        out = np.where(hit, np.minimum(out, t0 + free), out)
+    return out
+
+
+class LidarSim:
+    """Generates :class:`LidarScan` s for scan index k (sweep starting at k / rate)."""
+
+    def __init__(self, scene: Scene, traj: BodyTrajectory, T_imu_lidar: np.ndarray, cfg: LidarConfig,
+                 seed: int, noiseless: bool = False):
+        self.scene, self.traj, self.T_imu_lidar, self.cfg = scene, traj, T_imu_lidar, cfg
+        self.seed, self.noiseless = seed, noiseless
+        self.dirs, self.toff, self.ring = ray_pattern(cfg)
+        self._retro = mt.retro(scene.material)
+        self._gray = scene.albedo.mean(1)
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.cfg.rate_hz
+
+    def count(self) -> int:
+        return int(np.floor((self.traj.duration - self.period) * self.cfg.rate_hz + 1e-9)) + 1
+
+    def world_rays(self, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        """(origins, unit directions) in the world of every ray of the sweep starting at true time t0.
+
+        The LiDAR pose is exact at the firing-sequence times and linear in between (the 35 us within
+        one sequence; error < 1e-8 m and 1e-9 rad)."""
+        cols, period = self.cfg.columns, 1.0 / self.cfg.rate_hz
+        tc = t0 + np.arange(cols + 1) * period / cols
+        R_wi, p_wi = self.traj.pose(tc)
+        R_wl = R_wi @ self.T_imu_lidar[:3, :3]
+        o_c = p_wi + R_wi @ self.T_imu_lidar[:3, 3]
+        dirs = self.dirs.reshape(cols, 16, 3)
+        a = ((self.toff.reshape(cols, 16) - (tc[:-1, None] - t0)) * cols / period)[..., None]
+        RT = np.ascontiguousarray(R_wl.transpose(0, 2, 1))
+        d0 = dirs @ RT[:-1]
+        d1 = dirs @ RT[1:]
+        o = o_c[:-1, None, :] + a * (o_c[1:] - o_c[:-1])[:, None, :]
+        d = d0 + a * (d1 - d0)
+        return o.reshape(-1, 3), d.reshape(-1, 3)
+
+    def scan(self, k: int) -> LidarScan:
+        cfg = self.cfg
+        rng = np.random.default_rng([self.seed, 5, k])
+        t0 = k * self.period
+        o, d = self.world_rays(t0)
+        t_hit, prim, nrm = self.scene.cast(o, d)
+        hit = prim >= 0
+        prim_c = np.where(hit, prim, 0)
+        cos_inc = np.abs((nrm * d).sum(1))
+        albedo = self._gray[prim_c]
+        r = np.where(hit, t_hit, np.inf)
+        noisy = not self.noiseless
+        keep = hit & (r >= cfg.min_range) & (r <= cfg.max_range)
+        if noisy:
+            c_lo, c_hi = np.cos(np.radians(cfg.grazing_deg)), np.cos(np.radians(cfg.grazing_deg - 12.0))
+            p_graze = np.clip((cos_inc - c_lo) / (c_hi - c_lo), 0.0, 1.0)
+            power = albedo * cos_inc / np.maximum(r, 1e-3) ** 2
+            p_power = 1.0 / (1.0 + (cfg.power_threshold / np.maximum(power, 1e-12)) ** 4)
+            keep &= rng.random(len(r)) < p_graze * p_power
+        intensity = 100.0 * albedo * cos_inc
+        intensity = np.where(self._retro[prim_c], 150.0 + 100.0 * cos_inc, intensity)
+        n_dust = 0
+        clouds = [c for c in self.scene.dust if np.linalg.norm(c.centre - o[0]) < c.radii.max() + cfg.max_range]
+        if noisy and clouds:
+            r_dust = _dust_hits(clouds, o, d, np.where(hit, t_hit, cfg.max_range), rng)
+            dusty = np.isfinite(r_dust) & (r_dust >= cfg.min_range)
+            r = np.where(dusty, r_dust, r)
+            intensity = np.where(dusty, cfg.dust_intensity * rng.uniform(0.5, 1.5, len(r)), intensity)
+            keep |= dusty
+            n_dust = int(dusty.sum())
+        if noisy:
+            r = r + rng.normal(0.0, cfg.range_sigma, len(r))
+            intensity = intensity + rng.normal(0.0, 1.5, len(r))
+        xyz = (self.dirs[keep] * r[keep, None]).astype(np.float32)
+        stamp = t0 - cfg.time_offset
+        if noisy and cfg.stamp_jitter > 0:
+            stamp += float(rng.normal(0.0, cfg.stamp_jitter))
+        return LidarScan(
+            stamp=float(stamp), xyz=xyz, intensity=np.clip(intensity[keep], 0, 255).astype(np.float32),
+            ring=self.ring[keep].copy(), t_offset=self.toff[keep].astype(np.float32), topic="lidar",
+            frame_id="velodyne", meta={"index": k, "n_rays": len(r), "t_true": t0,
+                                       "n_dust": n_dust},
+        )
