@@ -21,6 +21,8 @@ from lvio.errors import LvioError
 # name -> (module, one-line summary). Keep in the order a newcomer meets them.
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("lvio.tools.simulate", "simulate a coal-mine roadway run with ground truth (bag, GT, calibration)"),
+    "enhance": ("lvio.tools.enhance_cmd", "enhance low-light images: a file, a folder or a bag's image topic"),
+    "enhance-bench": ("lvio.tools.enhance_bench_cmd", "benchmark enhancement methods: PSNR/SSIM/Delta-E, feature matches"),
     "bench": ("lvio.tools.bench", "run named benchmarks, print a table, write JSON/Markdown"),
     "info": ("lvio.tools.info", "show what a log holds: topics, rates, gaps, time fields, gravity"),
     "eval": ("lvio.tools.eval_cmd", "trajectory accuracy vs ground truth: APE, RPE, alignment (TUM/KITTI/ASL/ORB-SLAM/bags)"),

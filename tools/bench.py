@@ -23,6 +23,7 @@ from lvio.errors import LvioError
 
 # name -> (module, function, summary)
 BENCHMARKS: dict[str, tuple[str, str, str]] = {
+    "enhance": ("lvio.tools.bench_enhance", "run", "low-light enhancement: ms per 1280x720 gray frame, default vs OpenCV CLAHE"),
     "io": ("lvio.tools.bench_io", "run", "read + decode a VLP-16 + 200 Hz IMU + 30 Hz camera bag"),
     "sim": ("lvio.tools.bench_sim", "run", "simulator speed on the roadway preset: real-time factor per camera setting"),
     "eval": ("lvio.tools.bench_eval", "run", "APE + RPE of a 20k-pose trajectory, lvio vs evo side by side"),

@@ -1,0 +1,138 @@
+"""Point features for the enhancement benchmark, the same ones the visual front end uses.
+
+Choice (stated once, used everywhere): Shi-Tomasi corners (``cv2.goodFeaturesToTrack``, the
+VINS / LVI-SAM detector), then
+
+- consecutive frames (:func:`track`): pyramidal Lucas-Kanade tracking (21x21 window, 3 levels) with
+  a forward-backward check (1 px) and RANSAC fundamental-matrix verification (1 px, seeded) -- the
+  VINS-Mono front end;
+- a low-light image against its normal-light twin (:func:`pair_stats` with ``same_pose``): LK
+  assumes brightness constancy, which such a pair breaks by construction, so the corners are
+  described with upright ORB descriptors (rBRIEF, 256 bit, ``cv2.ORB.compute``), matched by Hamming
+  distance with Lowe's ratio test and a mutual-nearest check (``cv2.batchDistance``), and a match is
+  verified when it lands within ``same_pose_px`` (3 px) of where it started.
+
+Match success (the seed paper's measure) = verified matches / points extracted in the first image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+from lvio.enhance.color import luminance
+
+Verify = Literal["same_pose", "epipolar"]
+
+
+@dataclass
+class FeatureConfig:
+    max_corners: int = 500
+    quality: float = 0.01  # Shi-Tomasi quality level (fraction of the strongest corner)
+    min_distance: int = 8  # px between corners
+    block_size: int = 3
+    patch: int = 31  # ORB patch size (px); corners closer to the border are dropped
+    ratio: float = 0.8  # Lowe ratio on Hamming distances
+    max_hamming: int = 80  # of 256 bits
+    ransac_px: float = 1.0
+    lk_window: int = 21  # px, pyramidal Lucas-Kanade window
+    lk_levels: int = 3
+    fb_px: float = 1.0  # forward-backward tracking error limit
+    same_pose_px: float = 3.0
+    seed: int = 0
+
+
+@dataclass
+class Features:
+    xy: np.ndarray  # (N, 2) float32 pixel coordinates
+    desc: np.ndarray  # (N, 32) uint8 ORB descriptors
+
+
+@dataclass
+class MatchStats:
+    """What one image pair gave (counts are per pair)."""
+
+    extracted: int  # points in the first image (with a descriptor)
+    extracted_other: int
+    matched: int  # ratio + mutual descriptor matches
+    verified: int  # geometrically verified matches
+
+    @property
+    def success(self) -> float:
+        """Verified matches / extracted points (0 when nothing was extracted)."""
+        return self.verified / self.extracted if self.extracted else 0.0
+
+
+def detect(img: np.ndarray, cfg: FeatureConfig | None = None) -> Features:
+    """Shi-Tomasi corners + upright ORB descriptors on the (luminance of the) image."""
+    cfg = cfg or FeatureConfig()
+    gray = luminance(img)
+    pts = cv2.goodFeaturesToTrack(gray, cfg.max_corners, cfg.quality, cfg.min_distance, blockSize=cfg.block_size)
+    if pts is None or len(pts) == 0:
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8))
+    kps = cv2.KeyPoint.convert(pts.reshape(-1, 2), size=float(cfg.patch))
+    orb = cv2.ORB_create(edgeThreshold=cfg.patch, patchSize=cfg.patch)
+    kps, desc = orb.compute(gray, kps)
+    if desc is None or len(kps) == 0:
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8))
+    return Features(cv2.KeyPoint.convert(kps).astype(np.float32), desc)
+
+
+def match(a: Features, b: Features, cfg: FeatureConfig | None = None) -> np.ndarray:
+    """(M, 2) index pairs (i in a, j in b): Hamming ratio test + mutual nearest neighbours."""
+    cfg = cfg or FeatureConfig()
+    if len(a.desc) < 2 or len(b.desc) < 2:
+        return np.zeros((0, 2), np.int64)
+    d_ab, n_ab = cv2.batchDistance(a.desc, b.desc, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    _, n_ba = cv2.batchDistance(b.desc, a.desc, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1)
+    i = np.arange(len(a.desc))
+    j = n_ab[:, 0]
+    ok = (d_ab[:, 0] < cfg.ratio * d_ab[:, 1]) & (d_ab[:, 0] <= cfg.max_hamming) & (j >= 0)
+    ok &= n_ba[np.clip(j, 0, None), 0] == i
+    return np.stack([i[ok], j[ok]], axis=1).astype(np.int64)
+
+
+def verify(a: Features, b: Features, pairs: np.ndarray, mode: Verify, cfg: FeatureConfig | None = None) -> np.ndarray:
+    """Boolean mask over ``pairs``: geometrically consistent matches."""
+    cfg = cfg or FeatureConfig()
+    if len(pairs) == 0:
+        return np.zeros(0, bool)
+    pa, pb = a.xy[pairs[:, 0]], b.xy[pairs[:, 1]]
+    if mode == "same_pose":
+        return np.linalg.norm(pa - pb, axis=1) <= cfg.same_pose_px
+    if len(pairs) < 8:
+        return np.zeros(len(pairs), bool)
+    cv2.setRNGSeed(cfg.seed)
+    _, mask = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, cfg.ransac_px, 0.999, 2000)
+    return np.zeros(len(pairs), bool) if mask is None else mask.ravel().astype(bool)
+
+
+def track(img_a: np.ndarray, img_b: np.ndarray, cfg: FeatureConfig | None = None) -> MatchStats:
+    """Consecutive frames: corners of ``img_a`` tracked into ``img_b`` with pyramidal Lucas-Kanade
+    (forward-backward check ``fb_px``), then RANSAC fundamental-matrix inliers (the VINS front end)."""
+    cfg = cfg or FeatureConfig()
+    ga, gb = luminance(img_a), luminance(img_b)
+    p0 = cv2.goodFeaturesToTrack(ga, cfg.max_corners, cfg.quality, cfg.min_distance, blockSize=cfg.block_size)
+    if p0 is None or len(p0) == 0:
+        return MatchStats(0, 0, 0, 0)
+    win = (cfg.lk_window, cfg.lk_window)
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(ga, gb, p0, None, winSize=win, maxLevel=cfg.lk_levels)
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gb, ga, p1, None, winSize=win, maxLevel=cfg.lk_levels)
+    fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= cfg.fb_px)
+    a = Features(p0.reshape(-1, 2)[ok], np.zeros((int(ok.sum()), 0), np.uint8))
+    b = Features(p1.reshape(-1, 2)[ok], a.desc)
+    idx = np.arange(int(ok.sum()))
+    inl = verify(a, b, np.stack([idx, idx], axis=1), "epipolar", cfg)
+    return MatchStats(len(p0), len(p0), int(ok.sum()), int(inl.sum()))
+
+
+def pair_stats(img_a: np.ndarray, img_b: np.ndarray, mode: Verify, cfg: FeatureConfig | None = None) -> MatchStats:
+    """Extract, match and verify between two images (``mode``: same_pose or epipolar)."""
+    cfg = cfg or FeatureConfig()
+    fa, fb = detect(img_a, cfg), detect(img_b, cfg)
+    pairs = match(fa, fb, cfg)
+    ok = verify(fa, fb, pairs, mode, cfg)
+    return MatchStats(len(fa.xy), len(fb.xy), len(pairs), int(ok.sum()))

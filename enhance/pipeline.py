@@ -1,0 +1,201 @@
+"""The enhancement pipeline: methods by name, one typed config, a stateful per-sequence enhancer.
+
+The default (``"default"``) is the seed paper's chain, adaptive gamma followed by CLAHE
+(Ma & Yao 2024), tuned for mine imagery:
+
+1. white point: the 99.9th luminance percentile is stretched to full scale (a no-op when a lamp is
+   in view, so lamps are never clipped by the stretch);
+2. illumination-adaptive 2-D gamma (:mod:`lvio.enhance.gamma`) with an exposure target: the global
+   exponent ``g0`` makes the mean brightness ``gamma.target`` (0.6) and each pixel's exponent is
+   modulated by ``base^((m - I)/m)`` (base 0.9), lifting dark regions more than lamp-lit ones;
+   a gamma never clips, so back-lit regions are compressed, not blown out;
+3. noise budget: the input noise is estimated (Immerkaer 1996) and ``g0`` raised until the noise
+   lifted by the curve's slope at the mean level stays below ``gamma.max_noise`` (16 levels), so a
+   noise-dominated frame is not amplified into fake corners (LOL's real low-light pairs lift 12-20
+   levels of budget without reaching it; the simulator's dark stretch, sigma ~3.4, is capped);
+4. CLAHE on the luminance (clip 1.0, 4x4 tiles) for local contrast.
+
+Colour images: CIELAB L only (a, b kept), so chroma noise and colour casts of the dark image are not
+amplified. Chosen from measurements on the 19 LOL pairs (PSNR/SSIM/Delta-E, verified twin matches)
+and on the simulator's dark / back-lit frames (LK tracking success), see the enhance-bench report:
+the white-point stretch (+1.5 dB), Lab instead of HSV-V (+3 dB, SSIM +0.3), a mild local term
+(base 0.9: -0.4 dB on LOL's evenly lit scenes, kept for back-lit frames), CLAHE clip 1.0 / 4x4
+(clip 2 / 8x8 costs 0.7 dB and twin matches), no post-gamma blur (it raises LOL SSIM 0.60 -> 0.75
+but lowers LK tracking success on the simulator's frames), the noise budget (sim dark stretch LK
+success 54 -> 71 %, LOL unchanged for budgets 12-25).
+
+Frame-to-frame consistency: :class:`Enhancer` smooths the global tone curve (in the log domain)
+and the mean illumination with an exponential moving average (``temporal``), so a lamp entering
+the view eases the frame to its new curve instead of making it jump.
+
+Methods (``METHODS``): ``raw``, ``he``, ``msr``, ``dehaze`` (inverted-image dark channel),
+``agcwd`` (adaptive gamma alone, Huang 2013), ``gamma`` (the default's gamma stage alone, an
+ablation), ``clahe`` (alone), ``default``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from lvio.enhance.baselines import dehaze_inverted_luma, msr_luma
+from lvio.enhance.clahe import clahe_luma
+from lvio.enhance.color import Space, apply_on_luminance
+from lvio.enhance.gamma import GammaState, agcwd_lut, illumination_gamma_luma
+
+from lvio.errors import ConfigError
+
+
+@dataclass
+class GammaConfig:
+    """Illumination-adaptive gamma. ``target``: mean output brightness (0..1) the global exponent is
+    solved for (null: the published form, no exposure term); ``base``: 0.5 in the published form
+    (smaller = stronger local effect, 1 = global gamma only); ``width``: px across the down-sampled
+    illumination copy; ``sigmas``: blur scales as fractions of the image width."""
+
+    target: float | None = 0.6
+    base: float = 0.9
+    width: int = 160
+    sigmas: list[float] = field(default_factory=lambda: [0.01, 0.04, 0.12])
+    white_pct: float | None = 99.9  # stretch this luminance percentile to full scale first (null: off)
+    min_g0: float = 0.15  # smallest global exponent: caps the lift of very dark frames
+    max_noise: float | None = 16.0  # lifted-noise budget (8-bit levels at the mean level; null: no cap)
+
+
+@dataclass
+class ClaheConfig:
+    """CLAHE: ``clip`` limit (OpenCV units, ~2-3) and ``tiles`` per side."""
+
+    clip: float = 1.0
+    tiles: int = 4
+
+
+@dataclass
+class EnhanceConfig:
+    """Everything ``lvio enhance`` can be told (``--set key=value``)."""
+
+    method: str = "default"
+    space: Space = "lab"  # colour: "lab" (CIELAB L; a, b kept) or "v" (HSV value, hue and saturation kept)
+    # Gaussian sigma (px) after the gamma (0: off). 0.8 gives LOL SSIM 0.75 instead of 0.60, but costs
+    # LK tracking in the simulator's dark stretch 54 -> 44 % success: off for the front end by default.
+    denoise_sigma: float = 0.0
+    gamma: GammaConfig = field(default_factory=GammaConfig)
+    clahe: ClaheConfig = field(default_factory=ClaheConfig)
+    agcwd_alpha: float = 0.5  # AGCWD weighting exponent (Huang 2013 use 0.5)
+    msr_sigmas: list[float] = field(default_factory=lambda: [15.0, 80.0, 250.0])  # px at 250 px width
+    dehaze_omega: float = 0.8
+    temporal: float = 0.3  # EMA weight of the newest frame's tone curve and mean illumination (1: none)
+
+
+@dataclass
+class EnhanceStats:
+    """Health of one enhanced frame."""
+
+    method: str
+    mean_in: float  # mean luminance 0..1
+    mean_out: float
+    ms: float
+    gamma: GammaState | None = None
+
+
+LumaFn = Callable[[np.ndarray, EnhanceConfig, "Enhancer"], np.ndarray]
+
+
+def _raw(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+    return v
+
+
+def _he(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+    return cv2.equalizeHist(v)
+
+
+def _msr(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+    return msr_luma(v, tuple(cfg.msr_sigmas))
+
+
+def _dehaze(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+    return dehaze_inverted_luma(v, cfg.dehaze_omega)
+
+
+def _agcwd(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+    return cv2.LUT(v, agcwd_lut(v, cfg.agcwd_alpha))
+
+
+def _gamma(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+    g = cfg.gamma
+    out, st.last_gamma = illumination_gamma_luma(v, g.base, g.target, g.width, tuple(g.sigmas), g.white_pct,
+                                                 st.smooth, g.min_g0, g.max_noise)
+    if cfg.denoise_sigma > 0:
+        k = max(3, 2 * int(np.ceil(2.0 * cfg.denoise_sigma)) - 1)  # 3x3 up to sigma 1, 5x5 to 1.5, ...
+        out = cv2.GaussianBlur(out, (k, k), cfg.denoise_sigma)
+    return out
+
+
+def _clahe(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+    return clahe_luma(v, cfg.clahe.clip, cfg.clahe.tiles)
+
+
+def _default(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+    return _clahe(_gamma(v, cfg, st), cfg, st)
+
+
+# name -> (luminance function, one-line summary)
+METHODS: dict[str, tuple[LumaFn, str]] = {
+    "raw": (_raw, "no enhancement"),
+    "he": (_he, "global histogram equalisation"),
+    "msr": (_msr, "multi-scale Retinex (Jobson 1997)"),
+    "dehaze": (_dehaze, "dark-channel dehaze of the inverted image (Dong 2011)"),
+    "agcwd": (_agcwd, "adaptive gamma alone: weighting distribution (Huang 2013)"),
+    "gamma": (_gamma, "the default's 2-D adaptive gamma stage alone (ablation)"),
+    "clahe": (_clahe, "CLAHE alone"),
+    "default": (_default, "2-D adaptive gamma + CLAHE (lvio default)"),
+}
+
+
+class Enhancer:
+    """Enhance a stream of frames with one method; keeps the temporal state and the last stats."""
+
+    def __init__(self, cfg: EnhanceConfig | None = None, method: str | None = None):
+        self.cfg = cfg or EnhanceConfig()
+        self.method = method or self.cfg.method
+        if self.method not in METHODS:
+            raise ConfigError(f"unknown enhancement method {self.method!r}", "method", f"choose from {list(METHODS)}")
+        self._ema: dict[str, np.ndarray] = {}
+        self.last_gamma: GammaState | None = None
+        self.stats: EnhanceStats | None = None
+
+    def smooth(self, name: str, value: np.ndarray) -> np.ndarray:
+        """Exponential moving average of a per-frame quantity (weight ``cfg.temporal`` on the newest)."""
+        w = float(np.clip(self.cfg.temporal, 0.0, 1.0))
+        prev = self._ema.get(name)
+        if prev is not None and w < 1.0 and np.shape(prev) == np.shape(value):
+            value = (1.0 - w) * prev + w * value
+        self._ema[name] = value
+        return value
+
+    def reset(self) -> None:
+        self._ema.clear()
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        fn = METHODS[self.method][0]
+        seen: dict[str, float] = {}
+
+        def op(v: np.ndarray) -> np.ndarray:
+            out = fn(v, self.cfg, self)
+            seen["in"], seen["out"] = cv2.mean(v)[0] / 255.0, cv2.mean(out)[0] / 255.0
+            return out
+
+        self.last_gamma = None
+        out = apply_on_luminance(img, op, self.cfg.space)
+        self.stats = EnhanceStats(self.method, seen["in"], seen["out"], 1e3 * (time.perf_counter() - t0),
+                                  self.last_gamma)
+        return out
+
+
+def enhance(img: np.ndarray, method: str = "default", cfg: EnhanceConfig | None = None) -> np.ndarray:
+    """Enhance one image (gray or BGR, uint8 or float in [0, 1]) with the named method."""
+    return Enhancer(cfg, method)(img)

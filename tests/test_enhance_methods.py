@@ -1,0 +1,185 @@
+"""Enhancement methods on synthetic images with known properties."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from lvio.enhance import gamma as G
+from lvio.enhance.color import apply_on_luminance
+from lvio.enhance.pipeline import METHODS, EnhanceConfig, Enhancer, enhance
+from lvio.enhance.synth import add_lamp, darken
+
+from lvio.errors import ConfigError, DataError
+
+ALL = list(METHODS)
+
+
+def gradient(h: int = 64, w: int = 256) -> np.ndarray:
+    return np.tile(np.arange(w, dtype=np.uint8), (h, 1))
+
+
+def lamp_scene(seed: int = 0) -> np.ndarray:
+    """Dark textured room (mean ~10/255) with a saturating lamp at the right."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:180, 0:320].astype(np.float32)
+    tex = 110 + 50 * np.sin(x / 7.0) * np.cos(y / 5.0) + rng.normal(0, 5, x.shape)
+    return add_lamp(darken(np.clip(tex, 0, 255).astype(np.uint8), gain=0.005, seed=seed), (0.85, 0.4), 0.03, 0.5)
+
+
+def colour_scene() -> np.ndarray:
+    rng = np.random.default_rng(1)
+    img = np.zeros((96, 128, 3), np.uint8)
+    img[:, :64] = (20, 40, 60)  # dark orange-ish (BGR)
+    img[:, 64:] = (50, 15, 10)  # dark blue
+    return cv2.add(img, rng.integers(0, 4, img.shape, dtype=np.uint8))
+
+
+@pytest.mark.parametrize("method", ALL)
+@pytest.mark.parametrize("as_float", [False, True])
+@pytest.mark.parametrize("colour", [False, True])
+def test_dtype_shape_range(method, as_float, colour):
+    img = lamp_scene()
+    if colour:
+        img = cv2.merge([img, cv2.add(img, 5), img])
+    if as_float:
+        img = img.astype(np.float32) / 255.0
+    out = enhance(img, method)
+    assert out.shape == img.shape
+    assert out.dtype == (np.float32 if as_float else np.uint8)
+    assert np.isfinite(out).all()
+    assert out.min() >= 0 and out.max() <= (1.0 if as_float else 255)
+
+
+@pytest.mark.parametrize("method", ALL)
+@pytest.mark.parametrize("level", [0, 128, 255])
+def test_constant_images_no_nan(method, level):
+    for img in (np.full((40, 60), level, np.uint8), np.full((40, 60, 3), level, np.uint8),
+                np.full((40, 60), level / 255.0, np.float64)):
+        out = enhance(img, method)
+        assert np.isfinite(out).all()
+        assert float(np.ptp(out)) <= (1.0 / 255.0 if out.dtype == np.float32 else 1.0)  # stays constant
+    if level == 0 and "clahe" not in method and method != "default":  # CLAHE shifts flat tiles
+        assert enhance(np.zeros((40, 60), np.uint8), method).max() <= 110  # gamma: noise-floor level
+
+
+@pytest.mark.parametrize("method", ["raw", "he", "agcwd"])
+def test_global_tone_curves_monotonic(method):
+    out = enhance(gradient(), method).astype(int)
+    assert (np.diff(out, axis=1) >= 0).all()
+
+
+def test_agcwd_curve_brightens_dark_histogram():
+    dark = (gradient() // 4).astype(np.uint8)  # 0..63
+    lut = G.agcwd_lut(dark)
+    assert (np.diff(lut.astype(int)) >= 0).all()
+    assert lut[32] > 32 and lut[0] == 0
+
+
+def test_gamma_pointwise_monotonic_and_fast_path_matches_exact():
+    img = lamp_scene()
+    illum, small = G.illumination(img)
+    g, st = G.gamma_map(illum, 0.9, 0.6, small=small)
+    fast = G.apply_gamma_map(img, g, 200.0)
+    exact = G.apply_gamma_map(img, g, 200.0, max_err=0.0)
+    assert np.abs(fast.astype(int) - exact.astype(int)).max() <= 1
+    brighter = cv2.add(img, 10)
+    assert (G.apply_gamma_map(brighter, g, 200.0, max_err=0.0) >= exact).all()  # same g: monotone in x
+    ramp = G.gamma_lut(st.g0, 200.0).astype(int)
+    assert (np.diff(ramp) >= 0).all() and ramp[200] == 255
+
+
+def test_gamma_exposure_target_is_met():
+    img = (gradient(64, 256) // 8).astype(np.uint8)  # mean ~15/255
+    out, st = G.illumination_gamma_luma(img, base=1.0, target=0.5)
+    assert abs(out.mean() / 255.0 - 0.5) < 0.03
+    assert 0.15 <= st.g0 <= 1.0
+
+
+def test_default_lifts_dark_without_blowing_out_the_lamp():
+    img = lamp_scene()
+    out = enhance(img, "default")
+    dark = np.s_[:, :150]  # far from the lamp
+    assert img[dark].mean() < 20 and out[dark].mean() > 4 * img[dark].mean()
+    halo = np.s_[40:120, 200:320]
+    sat_in, sat_out = (img[halo] >= 250).mean(), (out[halo] >= 250).mean()
+    he_sat = (enhance(img, "he")[halo] >= 250).mean()
+    assert sat_out <= sat_in + 0.05  # the lamp's halo is not newly clipped
+    assert sat_out < he_sat  # unlike global histogram equalisation
+
+
+def test_colour_preserved_v_keeps_hue_lab_keeps_ab():
+    img = colour_scene()
+    cfg = EnhanceConfig(space="v")
+    out = Enhancer(cfg)(img)
+    h_in = cv2.cvtColor(img, cv2.COLOR_BGR2HSV_FULL)[..., 0].astype(int)
+    h_out = cv2.cvtColor(out, cv2.COLOR_BGR2HSV_FULL)[..., 0].astype(int)
+    dh = np.abs((h_in - h_out + 128) % 256 - 128)
+    assert np.median(dh) <= 3 and out.mean() > 2 * img.mean()
+    out_lab = Enhancer(EnhanceConfig(space="lab"))(img)
+    ab_in = cv2.cvtColor(img, cv2.COLOR_BGR2Lab)[..., 1:].astype(int)
+    ab_out = cv2.cvtColor(out_lab, cv2.COLOR_BGR2Lab)[..., 1:].astype(int)
+    assert np.median(np.abs(ab_in - ab_out)) <= 2
+
+
+def test_gray_as_three_channels_matches_gray():
+    g = lamp_scene()
+    c = cv2.merge([g, g, g])
+    out_g = enhance(g, "default", EnhanceConfig(space="v"))
+    out_c = enhance(c, "default", EnhanceConfig(space="v"))
+    assert np.array_equal(out_c[..., 0], out_g) and np.array_equal(out_c[..., 2], out_g)
+
+
+def test_temporal_smoothing_damps_a_lamp_entering_view():
+    """A lamp switching on must not make the rest of the frame jump (the tone curve is smoothed)."""
+    base = lamp_scene(0)
+    no_lamp = cv2.add(darken(np.full_like(base, 110), gain=0.005, seed=0), base // 2)  # textured, dark
+    with_lamp = no_lamp.copy()
+    with_lamp[20:120, 220:300] = 255  # a lamp switched on (no halo: the rest of the input is unchanged)
+    frames = [no_lamp] * 6 + [with_lamp] * 12
+    dark = np.s_[:, :150]
+    out = {}
+    for w in (1.0, 0.3):
+        enh = Enhancer(EnhanceConfig(temporal=w))
+        out[w] = [float(enh(f)[dark].mean()) for f in frames]
+        assert abs(out[w][4] - out[w][5]) < 0.5  # steady input: steady output
+    jump = {w: abs(m[6] - m[5]) for w, m in out.items()}
+    assert jump[1.0] > 2.0 and jump[0.3] < 0.5 * jump[1.0]
+    assert abs(out[0.3][-1] - out[1.0][-1]) < 0.1 * out[1.0][-1]  # and it converges to the same look
+
+
+def test_errors_name_the_problem():
+    with pytest.raises(ConfigError, match="unknown enhancement method"):
+        Enhancer(method="nope")
+    with pytest.raises(DataError, match="dtype"):
+        enhance(np.zeros((4, 4), np.int32))
+    with pytest.raises(DataError, match="shape"):
+        enhance(np.zeros((4, 4, 5), np.uint8))
+
+
+def test_apply_on_luminance_black_pixels_get_gray():
+    img = np.zeros((4, 4, 3), np.uint8)
+    out = apply_on_luminance(img, lambda v: np.full_like(v, 40), "v")
+    assert (out == 40).all()
+
+
+def test_noise_estimate_and_noise_budget():
+    rng = np.random.default_rng(4)
+    flat = np.full((360, 640), 60.0)
+    for sigma in (1.0, 3.0, 6.0):
+        noisy = np.clip(np.round(flat + rng.normal(0, sigma, flat.shape)), 0, 255).astype(np.uint8)
+        assert G.noise_sigma(noisy) == pytest.approx(sigma, rel=0.15)
+    g0 = G.noise_capped_g0(0.2, 5 / 255, 60.0, 3.4, 16.0)
+    assert 0.2 < g0 <= 1.0
+    w = 60 / 255
+    assert 3.4 * g0 * ((5 / 255) / w) ** (g0 - 1) / w <= 16.0 + 1e-6  # budget met
+    assert G.noise_capped_g0(0.2, 5 / 255, 60.0, 0.1, 16.0) == 0.2  # clean input: no cap
+    # a dark noisy frame is lifted less than a dark clean one of the same brightness
+    y, x = np.mgrid[0:180, 0:320].astype(np.float32)
+    scene = 6 + 4 * np.sin(x / 9.0) * np.cos(y / 7.0)
+    clean = np.clip(np.round(scene), 0, 255).astype(np.uint8)
+    noisy = np.clip(np.round(scene + rng.normal(0, 3.0, scene.shape)), 0, 255).astype(np.uint8)
+    enh_c, enh_n = Enhancer(), Enhancer()
+    out_c, out_n = enh_c(clean), enh_n(noisy)
+    assert not enh_c.stats.gamma.noise_capped and enh_n.stats.gamma.noise_capped
+    assert out_n.mean() < out_c.mean()

@@ -1,0 +1,55 @@
+"""Benchmark ``enhance``: ms per 1280x720 gray frame, lvio's default vs plain OpenCV CLAHE.
+
+The frame is synthesised (seeded): a textured roadway-like scene, dark (mean ~15/255) with a lamp
+and sensor noise. Each repetition times the default pipeline (``Enhancer()``, 2-D adaptive gamma +
+CLAHE), its gamma stage alone and a bare ``cv2.createCLAHE(2.0, (8, 8)).apply`` back to back, so
+all three see the same machine load; the ratio is reported via ``Measure.peer`` (> 1: faster than
+the peer; the target is default within 2x of CLAHE, i.e. ratio >= 0.5). ``*_cpu`` measures use
+process CPU time (all threads), which a loaded machine disturbs less than wall time.
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+from lvio.tools.bench import BenchContext, Measure
+
+
+def synth_frame(seed: int = 0, width: int = 1280, height: int = 720) -> np.ndarray:
+    from lvio.enhance.synth import add_lamp, darken
+
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:height, 0:width].astype(np.float32)
+    tex = 120 + 60 * np.sin(x / 29.0) * np.cos(y / 17.0) + 30 * np.sin((x + 2 * y) / 71.0)
+    tex += cv2.GaussianBlur(rng.normal(0, 40, (height, width)).astype(np.float32), (0, 0), 2.0)
+    base = np.clip(tex, 0, 255).astype(np.uint8)
+    return add_lamp(darken(base, gain=0.05, seed=seed), center=(0.8, 0.3), radius=0.02)
+
+
+def run(ctx: BenchContext) -> list[Measure]:
+    from lvio.enhance.pipeline import EnhanceConfig, Enhancer
+
+    img = synth_frame(ctx.seed)
+    enh, gam = Enhancer(), Enhancer(EnhanceConfig(method="gamma"))
+    cl = cv2.createCLAHE(2.0, (8, 8))
+    fns = {"default": lambda: enh(img), "gamma_stage": lambda: gam(img), "clahe_cv": lambda: cl.apply(img)}
+    for f in fns.values():  # warm-up (allocations, thread pool)
+        f()
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    for _ in range(30 if ctx.quick else 200):
+        for k, f in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            f()
+            wall[k].append(1e3 * (time.perf_counter() - t0))
+            cpu[k].append(1e3 * (time.process_time() - c0))
+    extra = {"frame": "1280x720 gray, synthetic dark + lamp", "mean_in": float(img.mean())}
+    return [
+        Measure("default_ms", wall["default"], "ms", peer="clahe_cv_ms", extra=extra),
+        Measure("gamma_stage_ms", wall["gamma_stage"], "ms", peer="clahe_cv_ms"),
+        Measure("clahe_cv_ms", wall["clahe_cv"], "ms"),
+        Measure("default_cpu_ms", cpu["default"], "ms", peer="clahe_cv_cpu_ms"),
+        Measure("clahe_cv_cpu_ms", cpu["clahe_cv"], "ms"),
+    ]
