@@ -25,6 +25,7 @@ from lvio.errors import LvioError
 BENCHMARKS: dict[str, tuple[str, str, str]] = {
     "enhance": ("lvio.tools.bench_enhance", "run", "low-light enhancement: ms per 1280x720 gray frame, default vs OpenCV CLAHE"),
     "io": ("lvio.tools.bench_io", "run", "read + decode a VLP-16 + 200 Hz IMU + 30 Hz camera bag"),
+    "lidar": ("lvio.frontends.lidar.bench", "run", "LiDAR front end ms per VLP-16 scan; BALM LiDAR-only ATE vs kiss-icp"),
     "sim": ("lvio.tools.bench_sim", "run", "simulator speed on the roadway preset: real-time factor per camera setting"),
     "eval": ("lvio.tools.bench_eval", "run", "APE + RPE of a 20k-pose trajectory, lvio vs evo side by side"),
 }

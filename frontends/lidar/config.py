@@ -1,0 +1,97 @@
+"""LiDAR front-end configuration (units in every field's comment; defaults: REFERENCES.md §2,
+LOAM / LeGO-LOAM / LIO-SAM practice for a VLP-16)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass
+class LidarConfig:
+    """Typed settings of :class:`lvio.frontends.lidar.LidarFrontend` (``--set lidar.<key>=<value>``)."""
+
+    # --- input ---
+    min_range: float = 0.5                 # m, closer points are dropped (robot body, dust)
+    max_range: float = 100.0               # m, farther points are dropped
+    deskew_samples: int = 24               # poses asked from pose_at per sweep (interpolated per point)
+
+    # --- range image (ring sensors) ---
+    n_rings: int = 16                      # rows of the range image (VLP-16)
+    n_columns: int = 1800                  # azimuth bins (0.2 deg for a VLP-16)
+    ground_rows: int = 8                   # rings 0..ground_rows-1 may hold ground (lowest beam = 0)
+    ground_max_slope_deg: float = 10.0     # deg, max slope between vertically adjacent ground points
+    sensor_mount_angle_deg: float = 0.0    # deg, LiDAR pitch relative to the ground plane
+
+    # --- segmentation (LeGO-LOAM) ---
+    segment: bool = True                   # drop small clusters as noise before feature extraction
+    segment_angle_deg: float = 10.0        # deg, neighbours join a cluster when beta > this. LeGO-LOAM
+                                           # uses 60 outdoors; in a 4 m roadway most wall returns are
+                                           # grazing and 60 kept only ~30 % of the points (sim:tiny)
+    min_cluster_points: int = 30           # keep a cluster with >= this many points, or ...
+    min_cluster_points_rings: int = 5      # ... >= this many points that ...
+    min_cluster_rings: int = 3             # ... span >= this many rings
+
+    # --- curvature features (LOAM) ---
+    curvature_half_window: int = 5         # neighbours each side for the range curvature
+    occlusion_depth_jump: float = 0.3      # m, depth jump marking the far side as occluded
+    occlusion_max_column_gap: int = 10     # columns, neighbours closer than this are tested for occlusion
+    parallel_beam_ratio: float = 0.02      # |r(i+-1) - r(i)| > ratio * r(i) on both sides -> rejected
+    sectors: int = 6                       # sectors per ring
+    edge_threshold: float = 1.0            # m^2, curvature above -> edge candidate
+    plane_threshold: float = 0.1           # m^2, curvature below -> plane candidate
+    max_edges_per_sector: int = 20         # strongest edges kept per sector
+    edge_voxel: float = 0.1                # m, edge down-sampling voxel (0 = off)
+    plane_voxel: float = 0.2               # m, plane down-sampling voxel
+
+    # --- ring-free features (k-NN PCA) ---
+    ringfree_voxel: float = 0.15           # m, input voxel before the neighbourhood analysis
+    ringfree_k: int = 10                   # neighbours for the local PCA
+    ringfree_radius: float = 1.0           # m, neighbours farther than this are ignored
+    ringfree_linear_edges: bool = False    # also take linear neighbourhoods as edges (off: on patterned
+                                           # scans, e.g. BALM's, they follow scan lines, not geometry)
+    ringfree_edge_linearity: float = 0.9   # (l1 - l2) / l1 above -> edge (thin structure), if enabled
+    ringfree_edge_variation: float = 0.08  # l3 / (l1 + l2 + l3) above -> edge (crease)
+    ringfree_plane_planarity: float = 0.6  # (l2 - l3) / l1 above (and low variation) -> plane
+
+    # --- local map ---
+    map_keyframes: int = 20                # keyframes kept in the local map
+    map_edge_voxel: float = 0.2            # m, edge map voxel
+    map_plane_voxel: float = 0.2           # m, plane map voxel (0.4 biased z by ~2 cm and pitch by
+                                           # ~0.1 deg per scan under the 1 m arched roof of sim corridor:
+                                           # 5-NN plane patches spanned too much of the curve)
+    map_voxel_mode: Literal["centroid", "nearest"] = "centroid"   # "nearest": a real sample per voxel
+    feature_voxel_mode: Literal["centroid", "nearest"] = "centroid"  # same for the scan's features
+
+    # --- scan-to-map matching (Gauss-Newton) ---
+    association: Literal["map", "knn"] = "map"  # "map": plane/line pre-fitted around each map point when a
+                                           # keyframe enters, 1-NN per feature (~3x cheaper per
+                                           # association); "knn": LOAM, k-NN + fit per feature
+    knn: int = 5                           # map neighbours per feature point
+    max_neighbour_dist: float = 1.0        # m, the k-th neighbour must be closer than this
+    edge_eig_ratio: float = 10.0           # accept a line if largest eigenvalue > ratio * second. LOAM
+                                           # uses 3; with 3 cm range noise chance-collinear noise edges
+                                           # then faked along-track certainty in the smooth roadway
+    plane_max_dist: float = 0.2            # m, all neighbours within this of the fitted plane
+    min_weight: float = 0.1                # LOAM weight s = 1 - 0.9 |d| / sqrt(|p|) must exceed this
+    robust_scale: float = 0.1              # m, Cauchy kernel scale for IRLS (0 = LOAM weights only)
+    max_iterations: int = 15               # Gauss-Newton iterations (re-associating when the pose moved
+                                           # > 10x the convergence thresholds since the last association)
+    converge_rotation_deg: float = 0.01    # deg, update below this (and translation) -> converged
+    converge_translation: float = 0.001    # m
+    min_correspondences: int = 50          # fewer -> the match is not trusted (proposal.ok False)
+    max_correction_translation: float = 2.0  # m, larger jump from the prediction -> not trusted
+    max_correction_rotation_deg: float = 20.0  # deg
+
+    # --- degeneracy (Zhang, Kaess, Singh ICRA 2016, normalised) ---
+    degeneracy_threshold: float = 0.01     # normalised eigenvalue (per unit weight, rotation scaled by
+                                           # the median point range) below -> degenerate direction
+                                           # (sim roadway: smooth stretch 0.004-0.005, arches/straps/
+                                           # curves/dark >= 0.023)
+    point_sigma: float = 0.05              # m, residual noise used for the information matrix
+    info_max_points: float = 500.0         # cap on the effective point count in the information
+                                           # (points are not independent; avoids fake certainty)
+
+    # --- keyframes (used by LidarOnlyOdometry; the LIO pipeline has its own) ---
+    keyframe_translation: float = 0.3      # m since the last keyframe
+    keyframe_rotation_deg: float = 5.0     # deg since the last keyframe
