@@ -185,3 +185,22 @@ def test_dust_hazes_the_image():
     dust = cv2.cvtColor(ds.camera.render(segment_time(ds, "dust", 0.5), 2).array, cv2.COLOR_BGR2GRAY)
     contrast = [float(np.std(g) / max(np.mean(g), 1)) for g in (lit, dust)]
     assert contrast[1] < 0.6 * contrast[0], contrast
+
+
+def test_adaptive_gbuffer_matches_a_ray_per_pixel():
+    """The adaptive G-buffer (rays on every 2nd row/column; a pixel between two samples on the same
+    triangle takes the exact ray/plane hit) equals one ray per render pixel, with far fewer rays."""
+    ds = make_sim("tiny", camera=(1280, 720, 30.0))  # shaded at 640x360
+    cam = ds.camera
+    assert cam.render_shape == (360, 640)
+    for t in (1.0, 8.0, 12.0):
+        T_wc = ds.pose_at(t)[0] @ ds.calibration.T_imu_cam
+        th, prim, nrm, D, rays = cam.gbuffer(T_wc)
+        t_all, p_all, n_all = cam._cast(T_wc[:3, 3].astype(np.float32), D)
+        same = prim == p_all
+        assert same.mean() > 0.998, same.mean()
+        hit = same & (p_all >= 0)
+        np.testing.assert_allclose(th[hit], t_all[hit], rtol=1e-4)
+        np.testing.assert_allclose(nrm[hit], n_all[hit], atol=1e-5)
+        assert (np.abs(th - t_all) > 0.05 * t_all).mean() < 1e-3  # depth wrong only on sub-sample slivers
+        assert rays < 0.7 * len(prim)

@@ -3,7 +3,9 @@
 Measures simulated seconds per wall second for consecutive 1 s chunks of the roadway run
 (all sensors, iterating ``SimDataset.read``), at the test camera resolution (320x180 @ 10 Hz),
 at the full 1280x720 @ 30 Hz, and LiDAR + IMU only, serial and with 2 render processes
-(``workers=2``); plus the cost of one LiDAR scan and one frame.
+(``workers=2``); plus the cost of one LiDAR scan and one frame. Serial cases also report the
+CPU-time real-time factor (simulated seconds per CPU second of this process, all its threads):
+on a shared machine wall time depends on the other load, CPU time much less so.
 Scene building (mesh + BVH, once per run) is reported separately in ``extra``.
 Issue 3 targets: >= 1x real time at the test resolution, >= 0.3x at 1280x720.
 """
@@ -16,15 +18,16 @@ import numpy as np
 from lvio.tools.bench import BenchContext, Measure
 
 
-def _chunks(ds, t0: float, seconds: float) -> list[float]:
-    """Real-time factor of each 1 s chunk from t0 (everything ``read`` yields, rendered fresh)."""
-    out = []
+def _chunks(ds, t0: float, seconds: float) -> tuple[list[float], list[float]]:
+    """Wall and CPU-time real-time factors of each 1 s chunk from t0 (everything ``read`` yields, rendered fresh)."""
+    wall, cpu = [], []
     for k in range(int(seconds)):
-        w = time.perf_counter()
+        w, c = time.perf_counter(), time.process_time()
         n = sum(1 for _ in ds.read(t0 + k, t0 + k + 1.0))
         assert n > 0
-        out.append(1.0 / (time.perf_counter() - w))
-    return out
+        wall.append(1.0 / (time.perf_counter() - w))
+        cpu.append(1.0 / max(time.process_time() - c, 1e-9))
+    return wall, cpu
 
 
 def _dataset(camera, seed: int, workers: int = 0):
@@ -54,7 +57,7 @@ def run(ctx: BenchContext) -> list[Measure]:
              ("full cam 1280x720@30, 2 workers", full_cam, 2, 2 if quick else 6)]
     for name, camera, workers, seconds in cases:
         ds, build, warm = _dataset(camera, ctx.seed, workers)
-        rtf = _chunks(ds, t0, seconds)
+        rtf, cpu = _chunks(ds, t0, seconds)
         ds.close()
         target = None if camera is False else (1.0 if camera == test_cam else 0.3)
         out.append(Measure(f"roadway realtime factor, {name}", rtf, "x realtime", higher_is_better=True,
@@ -63,6 +66,9 @@ def run(ctx: BenchContext) -> list[Measure]:
                                   "meets_target": None if target is None else bool(np.median(rtf) >= target)}))
         if workers:
             continue
+        out.append(Measure(f"roadway CPU-time realtime factor, {name}", cpu, "x realtime", higher_is_better=True,
+                           extra={"slice_s": [t0, t0 + seconds], "target": target,
+                                  "meets_target": None if target is None else bool(np.median(cpu) >= target)}))
         if camera is False:
             w = []
             for k in range(5):
@@ -71,10 +77,15 @@ def run(ctx: BenchContext) -> list[Measure]:
                 w.append(time.perf_counter() - a)
             out.append(Measure("one VLP-16 scan (28800 rays)", [x * 1e3 for x in w], "ms"))
         else:
-            w = []
-            for k in range(3):
-                a = time.perf_counter()
+            w, c, rays = [], [], []
+            for k in range(5):
+                a, b = time.perf_counter(), time.process_time()
                 ds.camera.frame(700 + k)
                 w.append(time.perf_counter() - a)
-            out.append(Measure(f"one frame {camera[0]}x{camera[1]}", [x * 1e3 for x in w], "ms"))
+                c.append(time.process_time() - b)
+                rays.append(ds.camera.info[700 + k].rays)
+            px = ds.camera.render_shape[0] * ds.camera.render_shape[1]
+            out.append(Measure(f"one frame {camera[0]}x{camera[1]}", [x * 1e3 for x in w], "ms",
+                               extra={"cpu_ms_median": round(float(np.median(c)) * 1e3, 1),
+                                      "rays_per_render_pixel": round(float(np.median(rays)) / px, 3)}))
     return out
