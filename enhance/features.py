@@ -1,7 +1,15 @@
 """Point features for the enhancement benchmark, the same ones the visual front end uses.
 
-Choice (stated once, used everywhere): Shi-Tomasi corners (``cv2.goodFeaturesToTrack``, the
-VINS / LVI-SAM detector), then
+Choice (stated once, used everywhere; the visual front end uses :func:`corners`): Shi-Tomasi
+corners (``cv2.goodFeaturesToTrack``, the VINS / LVI-SAM detector) with a noise-adaptive floor
+(:func:`noise_floor_mask`): a corner's minimum eigenvalue must exceed ``noise_k`` times what pure
+sensor noise of the local level produces (its 99.9th percentile), so that on a dark, gain-lifted
+frame noise and noisy straight edges do not fill the corner budget (the relative ``quality``
+threshold alone cannot do this: it scales with the strongest corner, not with the noise).
+``noise_k`` 2.5, from the simulator's dark stretch (default enhancement, 60 frames): k = 1 / 1.5 /
+2 / 2.5 / 3 gives 500 / 385 / 260 / 182 / 131 corners per frame at 85.4 / 87.0 / 90.0 / 91.7 /
+92.6 % LK success; 2.5 keeps more verified tracks per frame (167) than a VINS front end asks for
+(150) with a margin over 90 %; on LOL the twin-match ordering of the methods is unchanged. Then
 
 - consecutive frames (:func:`track`): pyramidal Lucas-Kanade tracking (21x21 window, 3 levels) with
   a forward-backward check (1 px) and RANSAC fundamental-matrix verification (1 px, seeded) -- the
@@ -18,6 +26,7 @@ Match success (the seed paper's measure) = verified matches / points extracted i
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal
 
 import cv2
@@ -33,6 +42,8 @@ class FeatureConfig:
     quality: float = 0.01  # Shi-Tomasi quality level (fraction of the strongest corner)
     min_distance: int = 8  # px between corners
     block_size: int = 3
+    noise_k: float | None = 2.5  # corner floor in units of the noise's 99.9th-percentile eigenvalue (null: off)
+    noise_tile: int = 32  # px, tiles of the local noise estimate
     patch: int = 31  # ORB patch size (px); corners closer to the border are dropped
     ratio: float = 0.8  # Lowe ratio on Hamming distances
     max_hamming: int = 80  # of 256 bits
@@ -65,11 +76,60 @@ class MatchStats:
         return self.verified / self.extracted if self.extracted else 0.0
 
 
+_IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+
+
+@lru_cache(maxsize=8)
+def noise_eigen_quantile(block_size: int, q: float = 99.9, seed: int = 0) -> float:
+    """``q``-th percentile of ``cv2.cornerMinEigenVal`` (Sobel 3x3, float input) on unit-variance
+    white Gaussian noise. Eigenvalues of the structure tensor are quadratic in the image, so for
+    noise of sigma s the percentile is ``s^2`` times this (computed once, seeded: 512x512 samples)."""
+    z = np.random.default_rng(seed).standard_normal((512, 512)).astype(np.float32)
+    e = cv2.cornerMinEigenVal(z, int(block_size), ksize=3)[8:-8, 8:-8]
+    return float(np.percentile(e, q))
+
+
+def local_noise(gray: np.ndarray, tile: int = 32) -> np.ndarray:
+    """Per-pixel noise sigma (8-bit levels): Immerkaer's Laplacian-difference residual (CVIU 1996)
+    per ``tile`` x ``tile`` block, robust to structure by its median (``sigma = median|r| /
+    (0.6745 * 6)``, ``|N| = 6``) on every 2nd pixel, floored at half the image's mean-residual
+    estimate (a tile clipped at black has a zero median but still sparse noise), up-sampled bilinearly."""
+    h, w = gray.shape
+    r = np.abs(cv2.filter2D(gray.astype(np.float32), -1, _IMMERKAER))
+    floor = 0.5 * np.sqrt(np.pi / 2.0) / 6.0 * float(cv2.mean(r[1:-1, 1:-1])[0])
+    t = max(4, min(int(tile), h, w))
+    th, tw = h // t, w // t
+    blocks = r[: th * t : 2, : tw * t : 2].reshape(th, t // 2, tw, t // 2).transpose(0, 2, 1, 3)
+    sig = np.median(blocks.reshape(th, tw, -1), axis=2) / (0.6745 * 6.0)
+    sig = np.maximum(sig, floor).astype(np.float32)
+    return cv2.resize(sig, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def noise_floor_mask(gray: np.ndarray, cfg: FeatureConfig) -> np.ndarray | None:
+    """uint8 mask of pixels whose Shi-Tomasi response beats the local noise floor
+    ``noise_k * s^2 * noise_eigen_quantile`` (None when ``noise_k`` is off)."""
+    if not cfg.noise_k:
+        return None
+    eig = cv2.cornerMinEigenVal(gray.astype(np.float32), cfg.block_size, ksize=3)
+    s = local_noise(gray, cfg.noise_tile)
+    thr = cv2.multiply(cv2.multiply(s, s), float(cfg.noise_k * noise_eigen_quantile(cfg.block_size)))
+    return (eig > thr).astype(np.uint8)
+
+
+def corners(gray: np.ndarray, cfg: FeatureConfig | None = None) -> np.ndarray:
+    """(N, 1, 2) float32 Shi-Tomasi corners of an 8-bit gray image above the noise floor (the front
+    end's detector; ``max_corners`` strongest, ``min_distance`` apart, ``quality`` of the strongest)."""
+    cfg = cfg or FeatureConfig()
+    pts = cv2.goodFeaturesToTrack(gray, cfg.max_corners, cfg.quality, cfg.min_distance, blockSize=cfg.block_size,
+                                  mask=noise_floor_mask(gray, cfg))
+    return np.zeros((0, 1, 2), np.float32) if pts is None else pts
+
+
 def detect(img: np.ndarray, cfg: FeatureConfig | None = None) -> Features:
-    """Shi-Tomasi corners + upright ORB descriptors on the (luminance of the) image."""
+    """Shi-Tomasi corners (noise floor) + upright ORB descriptors on the (luminance of the) image."""
     cfg = cfg or FeatureConfig()
     gray = luminance(img)
-    pts = cv2.goodFeaturesToTrack(gray, cfg.max_corners, cfg.quality, cfg.min_distance, blockSize=cfg.block_size)
+    pts = corners(gray, cfg)
     if pts is None or len(pts) == 0:
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8))
     kps = cv2.KeyPoint.convert(pts.reshape(-1, 2), size=float(cfg.patch))
@@ -114,8 +174,8 @@ def track(img_a: np.ndarray, img_b: np.ndarray, cfg: FeatureConfig | None = None
     (forward-backward check ``fb_px``), then RANSAC fundamental-matrix inliers (the VINS front end)."""
     cfg = cfg or FeatureConfig()
     ga, gb = luminance(img_a), luminance(img_b)
-    p0 = cv2.goodFeaturesToTrack(ga, cfg.max_corners, cfg.quality, cfg.min_distance, blockSize=cfg.block_size)
-    if p0 is None or len(p0) == 0:
+    p0 = corners(ga, cfg)
+    if len(p0) == 0:
         return MatchStats(0, 0, 0, 0)
     win = (cfg.lk_window, cfg.lk_window)
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(ga, gb, p0, None, winSize=win, maxLevel=cfg.lk_levels)

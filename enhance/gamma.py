@@ -258,6 +258,7 @@ def illumination_gamma_luma(
         if g0 > state.g0:
             g = g * np.float32(g0 / state.g0)
             state.g0, state.noise_capped = g0, True
+            state.gamma_min, state.gamma_max = float(g.min()), float(g.max())
     curve = np.float32(state.g0) * log_table(white)
     if smooth is not None:
         curve = smooth("curve", curve)

@@ -13,7 +13,13 @@ The default (``"default"``) is the seed paper's chain, adaptive gamma followed b
    lifted by the curve's slope at the mean level stays below ``gamma.max_noise`` (16 levels), so a
    noise-dominated frame is not amplified into fake corners (LOL's real low-light pairs lift 12-20
    levels of budget without reaching it; the simulator's dark stretch, sigma ~3.4, is capped);
-4. CLAHE on the luminance (clip 1.0, 4x4 tiles) for local contrast.
+4. CLAHE on the luminance (clip 1.0, 4x4 tiles) for local contrast;
+5. temporal denoise (sequences only, :mod:`lvio.enhance.denoise`): a motion-adaptive recursive
+   filter on the enhanced luminance (static weight 0.5, motion beyond 3 sigma), skipped when the
+   frame's noise is below 8 levels; a single image (LOL) is unaffected. Sim dark stretch, plain
+   Shi-Tomasi: LK success 70.8 -> 84.9 % (every spatial filter tried lowered it, 40-71 %); with
+   the front end's noise-floor detector (:mod:`lvio.enhance.features`) 91.7 % at 182 corners/frame
+   against 88.2 % at 73 without this stage (``gamma_clahe``).
 
 Colour images: CIELAB L only (a, b kept), so chroma noise and colour casts of the dark image are not
 amplified. Chosen from measurements on the 19 LOL pairs (PSNR/SSIM/Delta-E, verified twin matches)
@@ -30,7 +36,8 @@ the view eases the frame to its new curve instead of making it jump.
 
 Methods (``METHODS``): ``raw``, ``he``, ``msr``, ``dehaze`` (inverted-image dark channel),
 ``agcwd`` (adaptive gamma alone, Huang 2013), ``gamma`` (the default's gamma stage alone, an
-ablation), ``clahe`` (alone), ``default``.
+ablation), ``clahe`` (alone), ``gamma_clahe`` (the default without its temporal stage, an
+ablation: the paper's "gamma + CLAHE"), ``default``.
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ import numpy as np
 from lvio.enhance.baselines import dehaze_inverted_luma, msr_luma
 from lvio.enhance.clahe import clahe_luma
 from lvio.enhance.color import Space, apply_on_luminance
+from lvio.enhance.denoise import DenoiseState, TemporalDenoiseConfig, temporal_denoise
 from lvio.enhance.gamma import GammaState, agcwd_lut, illumination_gamma_luma
 
 from lvio.errors import ConfigError
@@ -80,10 +88,12 @@ class EnhanceConfig:
     method: str = "default"
     space: Space = "lab"  # colour: "lab" (CIELAB L; a, b kept) or "v" (HSV value, hue and saturation kept)
     # Gaussian sigma (px) after the gamma (0: off). 0.8 gives LOL SSIM 0.75 instead of 0.60, but costs
-    # LK tracking in the simulator's dark stretch 54 -> 44 % success: off for the front end by default.
+    # LK tracking in the simulator's dark stretch 70.9 -> 53.0 % success (blurred noise forms blob
+    # corners that do not persist): off for the front end by default; ``denoise`` is temporal instead.
     denoise_sigma: float = 0.0
     gamma: GammaConfig = field(default_factory=GammaConfig)
     clahe: ClaheConfig = field(default_factory=ClaheConfig)
+    denoise: TemporalDenoiseConfig = field(default_factory=TemporalDenoiseConfig)  # default only
     agcwd_alpha: float = 0.5  # AGCWD weighting exponent (Huang 2013 use 0.5)
     msr_sigmas: list[float] = field(default_factory=lambda: [15.0, 80.0, 250.0])  # px at 250 px width
     dehaze_omega: float = 0.8
@@ -99,6 +109,7 @@ class EnhanceStats:
     mean_out: float
     ms: float
     gamma: GammaState | None = None
+    denoise: DenoiseState | None = None
 
 
 LumaFn = Callable[[np.ndarray, EnhanceConfig, "Enhancer"], np.ndarray]
@@ -138,8 +149,13 @@ def _clahe(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
     return clahe_luma(v, cfg.clahe.clip, cfg.clahe.tiles)
 
 
-def _default(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+def _gamma_clahe(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
     return _clahe(_gamma(v, cfg, st), cfg, st)
+
+
+def _default(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+    out, st._history, st.last_denoise = temporal_denoise(_gamma_clahe(v, cfg, st), st._history, cfg.denoise)
+    return out
 
 
 # name -> (luminance function, one-line summary)
@@ -151,7 +167,8 @@ METHODS: dict[str, tuple[LumaFn, str]] = {
     "agcwd": (_agcwd, "adaptive gamma alone: weighting distribution (Huang 2013)"),
     "gamma": (_gamma, "the default's 2-D adaptive gamma stage alone (ablation)"),
     "clahe": (_clahe, "CLAHE alone"),
-    "default": (_default, "2-D adaptive gamma + CLAHE (lvio default)"),
+    "gamma_clahe": (_gamma_clahe, "2-D adaptive gamma + CLAHE, no temporal stage (ablation)"),
+    "default": (_default, "2-D adaptive gamma + CLAHE + temporal denoise (lvio default)"),
 }
 
 
@@ -165,6 +182,8 @@ class Enhancer:
             raise ConfigError(f"unknown enhancement method {self.method!r}", "method", f"choose from {list(METHODS)}")
         self._ema: dict[str, np.ndarray] = {}
         self.last_gamma: GammaState | None = None
+        self.last_denoise: DenoiseState | None = None
+        self._history: np.ndarray | None = None  # temporal denoise state (8-bit luminance)
         self.stats: EnhanceStats | None = None
 
     def smooth(self, name: str, value: np.ndarray) -> np.ndarray:
@@ -178,6 +197,7 @@ class Enhancer:
 
     def reset(self) -> None:
         self._ema.clear()
+        self._history = None
 
     def __call__(self, img: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
@@ -189,10 +209,10 @@ class Enhancer:
             seen["in"], seen["out"] = cv2.mean(v)[0] / 255.0, cv2.mean(out)[0] / 255.0
             return out
 
-        self.last_gamma = None
+        self.last_gamma, self.last_denoise = None, None
         out = apply_on_luminance(img, op, self.cfg.space)
         self.stats = EnhanceStats(self.method, seen["in"], seen["out"], 1e3 * (time.perf_counter() - t0),
-                                  self.last_gamma)
+                                  self.last_gamma, self.last_denoise)
         return out
 
 

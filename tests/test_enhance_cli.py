@@ -35,6 +35,11 @@ def test_enhance_file_and_folder(tmp_path, capsys):
     img = cv2.imread(str(out / "002.png"), 0)
     assert img.mean() > 4 * frames[2].mean()
     assert "target: 0.5" in (out / "enhance_config.yaml").read_text()
+    stills = tmp_path / "stills"
+    assert main(["enhance", str(src), str(stills), "--stills"]) == 0
+    from lvio.enhance.pipeline import enhance
+
+    assert np.array_equal(cv2.imread(str(stills / "003.png"), 0), enhance(frames[3]))  # no state from 000-002
 
 
 def test_enhance_errors_are_one_line(tmp_path, capsys):
@@ -75,7 +80,9 @@ def test_enhance_bench_on_a_sequence_folder(tmp_path):
     seq = res["sequences"]["seq"]["methods"]
     assert set(seq) == {"raw", "clahe", "default"} and seq["default"]["n"] == 3
     assert seq["default"]["verified"] <= seq["default"]["extracted"]
-    assert "| default |" in (out / "report.md").read_text()
+    assert len(res["sequences"]["seq"]["md5"]) == 32  # input fingerprint: tells input changes from nondeterminism
+    text = (out / "report.md").read_text()
+    assert "| default |" in text and "points/frame" in text and res["sequences"]["seq"]["md5"][:12] in text
     assert cv2.imread(str(out / "montage.png")) is not None
     assert (out / "config.yaml").exists()
 

@@ -183,3 +183,43 @@ def test_noise_estimate_and_noise_budget():
     out_c, out_n = enh_c(clean), enh_n(noisy)
     assert not enh_c.stats.gamma.noise_capped and enh_n.stats.gamma.noise_capped
     assert out_n.mean() < out_c.mean()
+
+
+def test_temporal_denoise_averages_static_noise_and_follows_motion():
+    from lvio.enhance.denoise import TemporalDenoiseConfig, temporal_denoise
+
+    rng = np.random.default_rng(7)
+    y, x = np.mgrid[0:120, 0:200].astype(np.float32)
+    clean = 100 + 40 * np.sin(x / 6.0) * np.cos(y / 5.0)
+    cfg = TemporalDenoiseConfig()  # weight 0.5: static noise variance x 1/3
+    hist, errs = None, []
+    for k in range(8):
+        scene = clean.copy()
+        scene[:, 20 * k + 10: 20 * k + 30] = 230  # a bright bar moving 20 px per frame
+        frame = np.clip(np.round(scene + rng.normal(0, 12, scene.shape)), 0, 255).astype(np.uint8)
+        out, hist, st = temporal_denoise(frame, hist, cfg)
+        bar = np.s_[:, 20 * k + 10: 20 * k + 30]
+        static = np.s_[:, 180:]
+        errs.append((np.std(out[static] - clean[static]), np.std(frame[static] - clean[static]),
+                     float(np.abs(out[bar].astype(float) - 230).mean())))
+    assert st.applied and 11 < st.noise < 14
+    sd_out, sd_in, bar_err = errs[-1]
+    assert sd_out < 0.7 * sd_in  # static noise averaged away (theory: 1/sqrt(3) = 0.58)
+    assert bar_err < 15  # the moving bar is at its new place (a ghost would leave it ~ 65 levels off)
+    clean_u8 = np.clip(np.round(clean), 0, 255).astype(np.uint8)
+    out, _, st = temporal_denoise(clean_u8, clean_u8.astype(np.float32), cfg)
+    assert not st.applied and out is clean_u8  # below min_noise: skipped
+
+
+def test_default_on_one_frame_is_gamma_clahe_and_sequences_get_denoised():
+    img = lamp_scene()
+    assert np.array_equal(enhance(img, "default"), enhance(img, "gamma_clahe"))  # a single image: no history
+    enh = Enhancer()
+    rng = np.random.default_rng(8)
+    frames = [cv2.add(img, rng.integers(0, 12, img.shape, dtype=np.uint8)) for _ in range(5)]  # static, noisy
+    outs = [enh(f).astype(float) for f in frames]
+    assert enh.stats.denoise.applied and enh.stats.denoise.noise >= 8 and enh.stats.denoise.static_fraction > 0.5
+    ref = Enhancer(method="gamma_clahe")
+    plain = [ref(f).astype(float) for f in frames]
+    assert ref.stats.denoise is None
+    assert np.std(outs[-1] - outs[-2]) < 0.8 * np.std(plain[-1] - plain[-2])  # less frame-to-frame noise

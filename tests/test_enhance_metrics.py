@@ -120,3 +120,45 @@ def test_lk_tracking_of_consecutive_frames():
     noise = np.random.default_rng(5).integers(0, 256, (300, 400)).astype(np.uint8)
     assert track(img, noise).success < 0.2
     assert track(np.zeros((60, 80), np.uint8), np.zeros((60, 80), np.uint8)).extracted == 0
+
+
+def test_noise_floor_rejects_pure_noise_and_keeps_real_corners():
+    from lvio.enhance.features import corners, local_noise, noise_eigen_quantile
+
+    rng = np.random.default_rng(6)
+    cfg, plain = FeatureConfig(), FeatureConfig(noise_k=None)
+    noise = np.clip(np.round(60 + rng.normal(0, 8, (240, 320))), 0, 255).astype(np.uint8)
+    assert local_noise(noise).mean() == pytest.approx(8.0, rel=0.15)
+    assert len(corners(noise, plain)) > 300  # the relative quality threshold lets noise fill the budget
+    assert len(corners(noise, cfg)) <= 3  # the noise floor does not
+    # a checkerboard (true corners every 20 px) under the same noise: the floor keeps the corners
+    yy, xx = np.mgrid[0:240, 0:320]
+    board = np.where(((yy // 20) + (xx // 20)) % 2 == 0, 40, 90).astype(np.float32)
+    noisy = np.clip(np.round(board + rng.normal(0, 8, board.shape)), 0, 255).astype(np.uint8)
+    pts = corners(noisy, cfg).reshape(-1, 2)
+    on_corner = np.hypot(*(((pts + 0.5) % 20.0 + 10.0) % 20.0 - 10.0).T) <= 3.0  # within 3 px of a grid node
+    assert len(pts) >= 100 and on_corner.mean() >= 0.9
+    assert on_corner.mean() > 1.5 * np.mean(np.hypot(*(((corners(noisy, plain).reshape(-1, 2) + 0.5) % 20.0
+                                                         + 10.0) % 20.0 - 10.0).T) <= 3.0)
+    # the calibration is s^2-scaled: ~0.1 % of pure-noise pixels exceed it at noise_k = 1
+    z = rng.normal(0, 5.0, (400, 400)).astype(np.float32)
+    frac = (cv2.cornerMinEigenVal(z, 3, ksize=3)[8:-8, 8:-8] > 25.0 * noise_eigen_quantile(3)).mean()
+    assert 0.0003 < frac < 0.003
+
+
+def test_sequence_results_do_not_depend_on_threads_or_repetition():
+    from lvio.enhance.evaluate import evaluate_sequence
+    from lvio.enhance.synth import darken
+
+    base = _texture(4, (180, 320))
+    frames = [darken(np.roll(base, (k, 2 * k), axis=(0, 1)), gain=0.05, seed=k) for k in range(5)]
+    key = lambda res: {m: (r.extracted, r.matched, r.verified) for m, r in res.items()}  # noqa: E731
+    n = cv2.getNumThreads()
+    try:
+        first = key(evaluate_sequence(frames, ["raw", "default"]))
+        cv2.setNumThreads(1)
+        single = key(evaluate_sequence(frames, ["raw", "default"]))
+    finally:
+        cv2.setNumThreads(n)
+    assert first == single == key(evaluate_sequence(frames, ["raw", "default"]))
+    assert first["default"][0] > 0

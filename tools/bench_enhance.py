@@ -2,8 +2,9 @@
 
 The frame is synthesised (seeded): a textured roadway-like scene, dark (mean ~15/255) with a lamp
 and sensor noise. Each repetition times the default pipeline (``Enhancer()``, 2-D adaptive gamma +
-CLAHE), its gamma stage alone and a bare ``cv2.createCLAHE(2.0, (8, 8)).apply`` back to back, so
-all three see the same machine load; the ratio is reported via ``Measure.peer`` (> 1: faster than
+CLAHE; its temporal denoise skips this frame: noise ~6.7 < 8 levels), the default with the temporal
+stage forced on (``default_denoised``: the cost on a noisy dark stream), its gamma stage alone and a
+bare ``cv2.createCLAHE(2.0, (8, 8)).apply`` back to back, so all four see the same machine load; the ratio is reported via ``Measure.peer`` (> 1: faster than
 the peer; the target is default within 2x of CLAHE, i.e. ratio >= 0.5). ``*_cpu`` measures use
 process CPU time (all threads), which a loaded machine disturbs less than wall time.
 """
@@ -33,8 +34,12 @@ def run(ctx: BenchContext) -> list[Measure]:
 
     img = synth_frame(ctx.seed)
     enh, gam = Enhancer(), Enhancer(EnhanceConfig(method="gamma"))
+    forced = EnhanceConfig()
+    forced.denoise.min_noise = 0.0
+    den = Enhancer(forced)
     cl = cv2.createCLAHE(2.0, (8, 8))
-    fns = {"default": lambda: enh(img), "gamma_stage": lambda: gam(img), "clahe_cv": lambda: cl.apply(img)}
+    fns = {"default": lambda: enh(img), "default_denoised": lambda: den(img), "gamma_stage": lambda: gam(img),
+           "clahe_cv": lambda: cl.apply(img)}
     for f in fns.values():  # warm-up (allocations, thread pool)
         f()
     wall = {k: [] for k in fns}
@@ -48,8 +53,10 @@ def run(ctx: BenchContext) -> list[Measure]:
     extra = {"frame": "1280x720 gray, synthetic dark + lamp", "mean_in": float(img.mean())}
     return [
         Measure("default_ms", wall["default"], "ms", peer="clahe_cv_ms", extra=extra),
+        Measure("default_denoised_ms", wall["default_denoised"], "ms", peer="clahe_cv_ms"),
         Measure("gamma_stage_ms", wall["gamma_stage"], "ms", peer="clahe_cv_ms"),
         Measure("clahe_cv_ms", wall["clahe_cv"], "ms"),
         Measure("default_cpu_ms", cpu["default"], "ms", peer="clahe_cv_cpu_ms"),
+        Measure("default_denoised_cpu_ms", cpu["default_denoised"], "ms", peer="clahe_cv_cpu_ms"),
         Measure("clahe_cv_cpu_ms", cpu["clahe_cv"], "ms"),
     ]

@@ -8,6 +8,7 @@ back-lit one), plus the effective config.yaml.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -140,6 +141,17 @@ def montage(rows: list[tuple[str, np.ndarray, np.ndarray | None]], methods: list
     return np.vstack(lines)
 
 
+def fingerprint(arrays) -> str:
+    """md5 of the input images (shapes and bytes): two runs whose numbers differ can be told apart
+    into 'the input changed' (e.g. the simulator was edited) and 'the pipeline is not deterministic'."""
+    h = hashlib.md5()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def _row(r) -> dict:
     d = {k: v for k, v in asdict(r).items() if k != "per_item"}
     d["success"] = r.success
@@ -149,14 +161,17 @@ def _row(r) -> dict:
 
 def report(results: dict) -> str:
     lines = ["# lvio enhance-bench", "",
-             "Feature detector/descriptor: Shi-Tomasi corners + upright ORB, Hamming ratio + mutual check; "
-             "pairs verified by the same-pose 3 px rule, sequences by a RANSAC fundamental matrix. "
+             "Feature detector/descriptor: Shi-Tomasi corners above a noise-adaptive floor (2.5x the 99.9th "
+             "percentile response of the local sensor noise; lvio.enhance.features.corners, the front end's "
+             "detector) + upright ORB, Hamming ratio + mutual check; "
+             "pairs verified by the same-pose 3 px rule, sequences by LK tracking (forward-backward 1 px) and a "
+             "RANSAC fundamental matrix (1 px). "
              "Match success = verified / extracted (points in the first image).",
              "Quality protocol: sRGB 8-bit, full image, no GT-mean correction; PSNR over all channels, "
              "SSIM (Gaussian 11x11, sigma 1.5) averaged over channels, CIEDE2000 mean. NIQE/BRISQUE: not "
              "available offline (no maintained package ships their models for this stack).", ""]
     for name, block in results["pairs"].items():
-        lines += [f"## Pairs: {name} ({block['n_pairs']} pairs)", "",
+        lines += [f"## Pairs: {name} ({block['n_pairs']} pairs; input md5 {block['md5'][:12]})", "",
                   "| method | PSNR dB | SSIM | Delta-E | points | matches | verified | success % | ms/frame |",
                   "|---|---|---|---|---|---|---|---|---|"]
         for m, r in block["methods"].items():
@@ -165,11 +180,13 @@ def report(results: dict) -> str:
         lines.append("")
     for name, block in results["sequences"].items():
         lines += [f"## Sequence: {name} ({block['n_frames']} frames{', DERIVED data' if block['derived'] else ''}; "
-                  f"input mean {block['mean_in']:.1f}/255, {100 * block['saturated_in']:.2f} % saturated)", "",
-                  "| method | points | matches | verified | success % | ms/frame |", "|---|---|---|---|---|---|"]
+                  f"input mean {block['mean_in']:.1f}/255, {100 * block['saturated_in']:.2f} % saturated; "
+                  f"input md5 {block['md5'][:12]})", "",
+                  "| method | points | points/frame | matches | verified | success % | ms/frame |",
+                  "|---|---|---|---|---|---|---|"]
         for m, r in block["methods"].items():
-            lines.append(f"| {m} | {r['extracted']} | {r['matched']} | {r['verified']} | {100 * r['success']:.1f} | "
-                         f"{r['ms_per_frame']:.1f} |")
+            lines.append(f"| {m} | {r['extracted']} | {r['extracted'] / max(r['n'], 1):.0f} | {r['matched']} | "
+                         f"{r['verified']} | {100 * r['success']:.1f} | {r['ms_per_frame']:.1f} |")
         lines.append("")
     return "\n".join(lines) + "\n"
 
@@ -196,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
         pairs = load_pairs(folder)
         res = evaluate_pairs(pairs, methods, cfg)
         results["pairs"][folder.name] = {"path": str(folder), "n_pairs": len(pairs),
+                                         "md5": fingerprint(a for p in pairs for a in p[1:]),
                                          "methods": {m: _row(r) for m, r in res.items()}}
         darkest = min(pairs, key=lambda p: float(p[1].mean()))
         rows.append((f"{folder.name}/{darkest[0]} dark", darkest[1], darkest[2]))
@@ -214,6 +232,7 @@ def run(args: argparse.Namespace) -> int:
         for name, fr, derived in variants:
             res = evaluate_sequence(fr, methods, cfg)
             results["sequences"][name] = {"path": str(src), "n_frames": len(fr), "derived": derived,
+                                          "md5": fingerprint(fr),
                                           "mean_in": float(np.mean([f.mean() for f in fr])),
                                           "saturated_in": float(np.mean([(f >= 250).mean() for f in fr])),
                                           "sim": meta, "methods": {m: _row(r) for m, r in res.items()}}

@@ -18,18 +18,20 @@ def configure(p: argparse.ArgumentParser) -> None:
     from lvio.enhance.pipeline import METHODS
 
     p.description = (
-        "Enhance low-light images (adaptive gamma + CLAHE by default).\n\n"
+        "Enhance low-light images (adaptive gamma + CLAHE + temporal denoise by default).\n\n"
         "IN is an image file, a folder of images (written to the folder OUT, same names) or a bag\n"
         "(its camera images are enhanced and written, with the other messages, to the bag OUT).\n\n"
-        "methods:\n" + "\n".join(f"  {n:8s} {s}" for n, (_, s) in METHODS.items()) +
+        "methods:\n" + "\n".join(f"  {n:11s} {s}" for n, (_, s) in METHODS.items()) +
         "\n\nexamples:\n"
         "  lvio enhance dark.png bright.png\n"
-        "  lvio enhance ../shared/data/lol_train20/low runs/lol_enhanced --method clahe --set clahe.clip=2.5\n"
+        "  lvio enhance ../shared/data/lol_train20/low runs/lol_enhanced --stills --set clahe.clip=2.5\n"
         "  lvio enhance run.bag run_enhanced.bag --set gamma.target=0.5"
     )
     p.add_argument("input", type=Path, help="image file, folder of images, or bag")
     p.add_argument("output", type=Path, help="output file / folder / bag")
     p.add_argument("--method", default=None, help="enhancement method (default: 'default')")
+    p.add_argument("--stills", action="store_true",
+                   help="a folder of unrelated images: no temporal state (tone-curve smoothing, denoise) between them")
     p.add_argument("--config", type=Path, default=None, help="YAML file with EnhanceConfig keys")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. gamma.target=0.5 (repeatable)")
@@ -96,7 +98,9 @@ def run(args: argparse.Namespace) -> int:
         if not files:
             raise DataError("no images in the folder", str(src), f"expected files ending in {IMAGE_EXT}")
         dst.mkdir(parents=True, exist_ok=True)
-        for f in files:  # one Enhancer: a folder is treated as a sequence (temporal smoothing)
+        for f in files:  # one Enhancer: a folder is a sequence (temporal smoothing, denoise) unless --stills
+            if args.stills:
+                enh.reset()
             _write(dst / f.name, enh(_read(f)))
         write_config(cfg, dst / "enhance_config.yaml")
         print(f"wrote {len(files)} images to {dst} ({enh.method}) and enhance_config.yaml")
