@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("lvio.tools.info", "show what a log holds: topics, rates, gaps, time fields, gravity"),
     "eval": ("lvio.tools.eval_cmd", "trajectory accuracy vs ground truth: APE, RPE, alignment (TUM/KITTI/ASL/ORB-SLAM/bags)"),
     "compare": ("lvio.tools.compare_cmd", "paper-style table (RMSE, STD) of several systems/scenes + plots"),
+    "run": ("lvio.tools.run_cmd", "run the LiDAR-inertial estimator on a log, the simulator or a folder of clouds"),
+    "demo": ("lvio.tools.demo_cmd", "simulate the coal-mine roadway, run the estimator, evaluate, plot"),
 }
 
 

@@ -28,6 +28,7 @@ BENCHMARKS: dict[str, tuple[str, str, str]] = {
     "lidar": ("lvio.frontends.lidar.bench", "run", "LiDAR front end ms per VLP-16 scan; BALM LiDAR-only ATE vs kiss-icp"),
     "sim": ("lvio.tools.bench_sim", "run", "simulator speed on the roadway preset: real-time factor per camera setting"),
     "eval": ("lvio.tools.bench_eval", "run", "APE + RPE of a 20k-pose trajectory, lvio vs evo side by side"),
+    "lio": ("lvio.tools.bench_lio", "run", "LiDAR-inertial odometry vs kiss-icp on the simulated roadway: ATE, drift, speed"),
 }
 
 

@@ -1,0 +1,309 @@
+"""The LiDAR-inertial estimator: IMU -> LiDAR front end -> fixed-lag smoother -> outputs, per scan.
+
+    est = Estimator(RunConfig(), calibration)
+    for m in dataset:                       # time-ordered ImuBatch / LidarScan (images ignored for now)
+        for out in est.add(m):              # a ScanOutput per processed scan
+            ...
+    for out in est.finish(): ...
+
+:meth:`Estimator.register_scan` is the whole algorithm for one sweep (read it like KISS-ICP's
+``register_frame``). A scan waits until the IMU covers its end time (or a later scan arrives: then it is
+processed across the IMU gap). Frames: body = IMU; world = gravity-aligned, yaw 0 and origin at the
+initial state.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from lvio.backend.smoother import FixedLagSmoother, SmootherConfig, SmootherHealth
+from lvio.calibration import Calibration, invert_T
+from lvio.frontends.imu import (
+    ImuBuffer,
+    ImuConfig,
+    ImuPropagator,
+    InitResult,
+    NavStateNp,
+    make_params,
+    static_init,
+)
+from lvio.frontends.lidar import LidarConfig, LidarFrontend, LidarResult
+from lvio.frontends.lidar.voxel import voxel_downsample
+from lvio.records import ImuBatch, LidarScan, Measurement
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class KeyframeConfig:
+    """Keyframe selection by motion and time (since the last keyframe)."""
+
+    translation: float = 0.5  # m
+    rotation_deg: float = 5.0  # deg
+    max_interval: float = 0.5  # s: a keyframe at least this often (keeps IMU factors short)
+    map_translation: float = 0.5  # m: a keyframe enters the LiDAR local map only this far from the last one ...
+    map_rotation_deg: float = 5.0  # deg: ... or turned this much (a stop adds no near-duplicate scans)
+    imu_gap: float = 0.25  # s: a larger hole in the IMU between keyframes -> no IMU factor (gap factor)
+    zupt_gyro_std: float = 0.01  # rad/s: IMU at rest (per-axis std since the last keyframe) below this ...
+    zupt_accel_std: float = 0.1  # m/s^2: ... and this ...
+    zupt_max_motion: float = 0.02  # m: ... and the LiDAR moved less than this -> zero-velocity prior
+
+
+@dataclass
+class RunConfig:
+    """Everything ``lvio run`` uses; written into each run folder as config.yaml."""
+
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    keyframe: KeyframeConfig = field(default_factory=KeyframeConfig)
+    scan_wait: float = 0.15  # s: process a scan without full IMU coverage once a scan this much newer exists
+    map_voxel: float = 0.2  # m: voxel of the exported map.ply
+    map_every: int = 20  # keyframes between incremental map.ply rewrites (0: only at the end)
+
+
+@dataclass
+class ScanHealth:
+    """One row of health.csv: what happened to one scan (flat: scalars and short strings)."""
+
+    t: float = float("nan")  # pose time = sweep end, IMU clock [s]
+    stamp: float = float("nan")  # sweep start [s]
+    status: str = ""  # ok | lidar: <status> | waiting for IMU init | empty scan
+    keyframe: bool = False
+    n_points: int = 0
+    deskewed: bool = False
+    lidar_ok: bool = False
+    lidar_status: str = ""
+    lidar_warning: str = ""
+    edges: int = 0
+    planes: int = 0
+    correspondences: int = 0
+    iterations: int = 0
+    residual_rms: float = float("nan")
+    n_degenerate: int = 0
+    min_eigenvalue: float = float("nan")
+    imu_max_gap: float = 0.0  # s, largest hole in the IMU since the previous scan
+    imu_gap: bool = False
+    zupt: bool = False  # zero-velocity prior added (at rest)
+    velocity_hold: bool = False  # velocity held along a LiDAR-degenerate direction
+    smoother_reset: bool = False
+    smoother_reason: str = ""
+    smoother_ms: float = 0.0
+    frontend_ms: float = 0.0
+    total_ms: float = 0.0
+    speed: float = 0.0  # m/s
+    bias_gyro: float = 0.0  # |b_g| rad/s
+    bias_accel: float = 0.0  # |b_a| m/s^2
+    x: float = float("nan")
+    y: float = float("nan")
+    z: float = float("nan")
+
+
+@dataclass
+class ScanOutput:
+    """Pose of the body at the scan's end time, with what the viewer and the map need."""
+
+    t: float
+    T_world_imu: np.ndarray
+    keyframe: bool
+    health: ScanHealth
+    lidar: LidarResult | None = None
+    smoother: SmootherHealth | None = None
+
+
+class Estimator:
+    """LiDAR-inertial odometry over a time-ordered measurement stream (see the module docstring)."""
+
+    def __init__(self, cfg: RunConfig, calib: Calibration):
+        self.cfg = cfg
+        self.calib = calib
+        self.lidar_dt = float(calib.time_offset.get("lidar", 0.0))  # t_imu = t_lidar + offset
+        self.buffer = ImuBuffer(keep=cfg.imu.buffer_keep)
+        self.params = make_params(calib.imu, calib.gravity, cfg.imu.integration_sigma)
+        self.propagator = ImuPropagator(self.buffer, calib.gravity)
+        self.frontend = LidarFrontend(cfg.lidar, calib.T_imu_lidar)
+        self.smoother = FixedLagSmoother(cfg.smoother, self.params)
+        self.init: InitResult | None = None
+        self.pending: list[LidarScan] = []
+        self.last_kf_T: np.ndarray | None = None
+        self.last_map_T: np.ndarray | None = None
+        self.last_scan_t = -np.inf
+        self.n_scans = 0
+        self.n_keyframes = 0
+        self._map_parts: list[np.ndarray] = []  # world points of keyframes, voxel down-sampled
+
+    # -- stream handling ----------------------------------------------------------------------
+    def add(self, m: Measurement) -> list[ScanOutput]:
+        """Feed one measurement; returns the scans that could be processed now."""
+        if isinstance(m, ImuBatch):
+            self.buffer.add(m)
+        elif isinstance(m, LidarScan):
+            self.pending.append(m)
+        else:
+            return []
+        out = []
+        while self.pending:
+            scan = self.pending[0]
+            t_end = self._t_end(scan)
+            newest = self.pending[-1].stamp + self.lidar_dt
+            if self.buffer.t_last >= t_end or newest - t_end > self.cfg.scan_wait:
+                out.append(self.register_scan(self.pending.pop(0)))
+            else:
+                break
+        return out
+
+    def finish(self) -> list[ScanOutput]:
+        """Process scans still waiting for IMU at the end of the log."""
+        out = [self.register_scan(s) for s in self.pending]
+        self.pending = []
+        return out
+
+    def _t_end(self, scan: LidarScan) -> float:
+        has_t = scan.t_offset is not None and len(scan.t_offset) > 0
+        return scan.stamp + self.lidar_dt + (float(np.max(scan.t_offset)) if has_t else 0.0)
+
+    def pose_at(self, t_lidar_clock: np.ndarray) -> np.ndarray:
+        """PoseAtFn in the LiDAR clock (the front end's scan times) -> T_world_imu."""
+        return self.propagator.pose_at(np.asarray(t_lidar_clock, dtype=float) + self.lidar_dt)
+
+    # -- the algorithm, one scan --------------------------------------------------------------
+    def register_scan(self, scan: LidarScan) -> ScanOutput:
+        """IMU propagation -> deskew + scan-to-map match -> keyframe? -> smoother -> map."""
+        t0 = time.perf_counter()
+        self.n_scans += 1
+        h = ScanHealth(t=self._t_end(scan), stamp=scan.stamp + self.lidar_dt, n_points=len(scan))
+        h.imu_max_gap = self.buffer.max_gap(max(self.last_scan_t, h.stamp - 0.1), h.t)
+        h.imu_gap = h.imu_max_gap > self.cfg.keyframe.imu_gap
+        self.last_scan_t = h.t
+        if not self._initialised(h):
+            return ScanOutput(h.t, np.full((4, 4), np.nan), False, h)
+
+        # 1. front end from the IMU prediction (deskew to the sweep end, match against the local map)
+        result = self.frontend.process(scan, self.pose_at)
+        t_end = result.proposal.t + self.lidar_dt
+        h.t = t_end
+        self._fill_lidar_health(h, result)
+        T_pred, v_pred = (a[0] for a in self.propagator.predict(np.array([t_end])))
+
+        # 2. keyframe? then smoother update with the IMU factor and the LiDAR factor
+        kf = self._is_keyframe(t_end, result.proposal.T_world_imu if result.proposal.ok else T_pred, result)
+        sm_h = None
+        if kf and t_end - self.smoother.latest.t < 0.02:  # (almost) at the initial state: map only
+            kf = False
+            if self.frontend.map.empty and result.features_imu.get("plane", np.zeros(0)).size:
+                self.frontend.add_keyframe(result, T_pred)
+                self._add_to_map(T_pred, result.features_imu.get("points", np.zeros((0, 3))))
+                self.last_map_T = T_pred
+        if kf:
+            prev = self.smoother.latest
+            gap = self.buffer.max_gap(prev.t, t_end) > self.cfg.keyframe.imu_gap
+            pim = None if gap else self.buffer.preintegrate(prev.t, t_end, prev.gtsam_bias, self.params)
+            still = self._at_rest(prev.t, t_end, prev.T_world_imu, result)
+            est, sm_h = self.smoother.add_keyframe(t_end, T_pred, v_pred, pim, result.proposal,
+                                                   result.correspondences, zero_velocity=still)
+            if sm_h.reset:
+                self.frontend.reset()  # the map was built from poses the smoother no longer trusts
+            T = est.T_world_imu
+            self.propagator.set_anchor(NavStateNp(est.t, T[:3, :3], T[:3, 3], est.v_world), est.gtsam_bias)
+            n_feat = len(result.features_imu.get("edge", [])) + len(result.features_imu.get("plane", []))
+            if n_feat > 0 and self._map_worthy(T):
+                self.frontend.add_keyframe(result, T)
+                self._add_to_map(T, result.features_imu.get("points", np.zeros((0, 3))))
+                self.last_map_T = T
+            self.last_kf_T = T
+            self.n_keyframes += 1
+            h.smoother_reset, h.smoother_reason, h.smoother_ms = sm_h.reset, sm_h.reason, sm_h.update_ms
+            h.imu_gap = h.imu_gap or sm_h.imu_gap
+            h.zupt = sm_h.zupt
+            h.velocity_hold = sm_h.n_velocity_holds > 0
+            h.speed, h.bias_gyro, h.bias_accel = sm_h.speed, sm_h.gyro_bias_norm, sm_h.accel_bias_norm
+        else:  # 3. non-keyframe: the LiDAR match if trusted, else the IMU prediction
+            T = result.proposal.T_world_imu if result.proposal.ok else T_pred
+            b = self.smoother.latest.bias
+            h.speed = float(np.linalg.norm(v_pred))
+            h.bias_accel, h.bias_gyro = float(np.linalg.norm(b[:3])), float(np.linalg.norm(b[3:]))
+        h.keyframe = kf
+        h.status = "ok" if result.proposal.ok else f"lidar: {result.health.status}"
+        if sm_h is not None and sm_h.reset:
+            h.status = f"reset: {sm_h.reason}"
+        h.x, h.y, h.z = (float(v) for v in T[:3, 3])
+        h.total_ms = 1e3 * (time.perf_counter() - t0)
+        return ScanOutput(t_end, T, kf, h, result, sm_h)
+
+    def _initialised(self, h: ScanHealth) -> bool:
+        """Static initialisation once the IMU covers ``imu.init_window``; the first keyframe state."""
+        if self.init is not None:
+            return True
+        if len(self.buffer.t) == 0 or self.buffer.t_last - self.buffer.t[0] < self.cfg.imu.init_window:
+            h.status = "waiting for IMU init"
+            return False
+        self.init = init = static_init(self.buffer.batch(), self.cfg.imu, self.calib.gravity)
+        if not init.ok:
+            h.status = f"IMU init failed: {init.message}"
+            self.init = None
+            return False
+        T0 = np.eye(4)
+        T0[:3, :3] = init.R_world_imu
+        bias = np.r_[init.accel_bias, init.gyro_bias]
+        st = self.smoother.initialize(init.t, T0, np.zeros(3), bias, still=init.still)
+        self.propagator.set_anchor(NavStateNp(st.t, T0[:3, :3], T0[:3, 3], np.zeros(3)), st.gtsam_bias)
+        log.info("IMU init: %s (roll %.2f, pitch %.2f deg)", init.message, *init.roll_pitch_deg)
+        return True
+
+    def _at_rest(self, t0: float, t1: float, T_prev: np.ndarray, result: LidarResult) -> bool:
+        """Zero-velocity detection: IMU still over [t0, t1] (>= 0.2 s) and the LiDAR match barely moved."""
+        c = self.cfg.keyframe
+        b = self.buffer
+        m = (b.t >= t0) & (b.t <= t1)
+        if t1 - t0 < 0.2 or m.sum() < 20 or not result.proposal.ok:
+            return False
+        if b.gyro[m].std(axis=0).max() > c.zupt_gyro_std or b.accel[m].std(axis=0).max() > c.zupt_accel_std:
+            return False
+        return bool(np.linalg.norm(result.proposal.T_world_imu[:3, 3] - T_prev[:3, 3]) < c.zupt_max_motion)
+
+    def _map_worthy(self, T: np.ndarray) -> bool:
+        c = self.cfg.keyframe
+        if self.last_map_T is None or self.frontend.map.empty:
+            return True
+        dT = invert_T(self.last_map_T) @ T
+        return bool(np.linalg.norm(dT[:3, 3]) >= c.map_translation
+                    or np.degrees(Rotation.from_matrix(dT[:3, :3]).magnitude()) >= c.map_rotation_deg)
+
+    def _is_keyframe(self, t: float, T: np.ndarray, result: LidarResult) -> bool:
+        c = self.cfg.keyframe
+        if self.last_kf_T is None or self.frontend.map.empty:
+            return True
+        dT = invert_T(self.last_kf_T) @ T
+        moved = np.linalg.norm(dT[:3, 3]) >= c.translation
+        turned = np.degrees(Rotation.from_matrix(dT[:3, :3]).magnitude()) >= c.rotation_deg
+        return bool(moved or turned or t - self.smoother.latest.t >= c.max_interval)
+
+    @staticmethod
+    def _fill_lidar_health(h: ScanHealth, result: LidarResult) -> None:
+        lh = result.health
+        h.deskewed, h.lidar_ok, h.lidar_status, h.lidar_warning = lh.deskewed, result.proposal.ok, lh.status, lh.warning
+        h.edges, h.planes = lh.edge_features, lh.plane_features
+        h.correspondences, h.iterations, h.residual_rms = lh.corr_edge + lh.corr_plane, lh.iterations, lh.residual_rms
+        h.n_degenerate = lh.n_degenerate
+        ev = np.asarray(lh.eigenvalues, dtype=float)
+        h.min_eigenvalue = float(np.nanmin(ev)) if np.isfinite(ev).any() else float("nan")
+        h.frontend_ms = lh.ms_total
+
+    def _add_to_map(self, T: np.ndarray, points_imu: np.ndarray) -> None:
+        if len(points_imu) == 0:
+            return
+        self._map_parts.append(voxel_downsample(points_imu @ T[:3, :3].T + T[:3, 3], self.cfg.map_voxel))
+        if len(self._map_parts) >= 20:  # merge so memory stays bounded by the mapped volume
+            self._map_parts = [voxel_downsample(np.concatenate(self._map_parts), self.cfg.map_voxel)]
+
+    def map_points(self) -> np.ndarray:
+        """World-frame map from the keyframes' deskewed points (voxel centroids, ``map_voxel``)."""
+        if not self._map_parts:
+            return np.zeros((0, 3))
+        return voxel_downsample(np.concatenate(self._map_parts), self.cfg.map_voxel)
+
