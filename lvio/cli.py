@@ -20,15 +20,15 @@ from lvio.errors import LvioError
 
 # name -> (module, one-line summary). Keep in the order a newcomer meets them.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("lvio.tools.demo_cmd", "simulate the coal-mine roadway, run the estimator, evaluate, plot"),
+    "run": ("lvio.tools.run_cmd", "run the LiDAR-inertial estimator on a log, the simulator or a folder of clouds"),
+    "info": ("lvio.tools.info", "show what a log holds: topics, rates, gaps, time fields, gravity"),
     "simulate": ("lvio.tools.simulate", "simulate a coal-mine roadway run with ground truth (bag, GT, calibration)"),
+    "eval": ("lvio.tools.eval_cmd", "trajectory accuracy vs ground truth: APE, RPE, alignment (TUM/KITTI/ASL/ORB-SLAM/bags)"),
+    "compare": ("lvio.tools.compare_cmd", "paper-style table (RMSE, STD) of several systems/scenes + plots"),
     "enhance": ("lvio.tools.enhance_cmd", "enhance low-light images: a file, a folder or a bag's image topic"),
     "enhance-bench": ("lvio.tools.enhance_bench_cmd", "benchmark enhancement methods: PSNR/SSIM/Delta-E, feature matches"),
     "bench": ("lvio.tools.bench", "run named benchmarks, print a table, write JSON/Markdown"),
-    "info": ("lvio.tools.info", "show what a log holds: topics, rates, gaps, time fields, gravity"),
-    "eval": ("lvio.tools.eval_cmd", "trajectory accuracy vs ground truth: APE, RPE, alignment (TUM/KITTI/ASL/ORB-SLAM/bags)"),
-    "compare": ("lvio.tools.compare_cmd", "paper-style table (RMSE, STD) of several systems/scenes + plots"),
-    "run": ("lvio.tools.run_cmd", "run the LiDAR-inertial estimator on a log, the simulator or a folder of clouds"),
-    "demo": ("lvio.tools.demo_cmd", "simulate the coal-mine roadway, run the estimator, evaluate, plot"),
 }
 
 
