@@ -59,7 +59,11 @@ class RunConfig:
     """Everything ``lvio run`` uses; written into each run folder as config.yaml."""
 
     imu: ImuConfig = field(default_factory=ImuConfig)
-    lidar: LidarConfig = field(default_factory=LidarConfig)
+    # the IMU prediction is good to ~cm, so the scan-to-map association / k-NN fit radius is gated at
+    # 2x the 0.2 m map voxel instead of the LiDAR-only 1.0 m (which must cover a constant-velocity
+    # guess): wider, extrapolated matches pulled scans back along the roadway (sim roadway ATE
+    # 0.73 -> 0.42 m seed 0, 0.96 -> 0.47 m seed 1; corridor 0.025 -> 0.042 m)
+    lidar: LidarConfig = field(default_factory=lambda: LidarConfig(max_neighbour_dist=0.4))
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     keyframe: KeyframeConfig = field(default_factory=KeyframeConfig)
     scan_wait: float = 0.15  # s: process a scan without full IMU coverage once a scan this much newer exists
