@@ -59,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     if selected not in COMMANDS:
         selected = None
     debug = "--debug" in argv
+    prog = f"lvio {selected}" if selected else "lvio"
     logging.basicConfig(
         level=logging.DEBUG if debug else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
     )
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     except LvioError as exc:
         if debug:
             raise
-        print(f"lvio {selected or ''}: error: {exc.line()}".replace("  ", " "), file=sys.stderr)
+        print(f"{prog}: error: {exc.line()}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("lvio: interrupted; outputs written so far are kept", file=sys.stderr)
@@ -81,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         print(
-            f"lvio {selected or ''}: error: {exc.__class__.__name__}: {exc} -> rerun with --debug for the traceback",
+            f"{prog}: error: {exc.__class__.__name__}: {exc} -> rerun with --debug for the traceback",
             file=sys.stderr,
         )
         return 1

@@ -14,7 +14,7 @@ import importlib
 import json
 import platform
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -137,4 +137,4 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["BENCHMARKS", "BenchContext", "Measure", "asdict", "run_benchmarks"]
+__all__ = ["BENCHMARKS", "BenchContext", "Measure", "run_benchmarks"]
