@@ -15,10 +15,10 @@ from collections.abc import Iterable, Iterator
 from functools import cached_property
 from pathlib import Path
 
-import cv2
 import numpy as np
 import yaml
 from lvio.datasets.base import TopicInfo
+from lvio.datasets.images import ImageDecode, ImageMode, decode_buffer
 from lvio.datasets.trajectory import Trajectory, read_asl_csv
 
 from lvio.calibration import Calibration, CameraModel, ImuNoise, invert_T, validate_transform
@@ -66,10 +66,13 @@ class EurocDataset:
     """An EuRoC ASL folder (the one holding ``mav0/``, or ``mav0`` itself).
 
     ``imu_batch_max``: IMU samples per ImuBatch at most; between two camera frames the IMU comes
-    as one batch (or several when the gap holds more samples).
+    as one batch (or several when the gap holds more samples). ``image_mode`` / ``image_reduce``:
+    how frames are decoded (:class:`lvio.datasets.images.ImageDecode`; the calibration stays that
+    of the full-size camera: ``calibration.camera.scaled(image.reduction)``).
     """
 
-    def __init__(self, path: str | Path, camera: str = "cam0", imu_batch_max: int = 200):
+    def __init__(self, path: str | Path, camera: str = "cam0", imu_batch_max: int = 200,
+                 image_mode: ImageMode = "unchanged", image_reduce: int = 1):
         root = Path(path)
         self.mav0 = root if root.name == "mav0" else root / "mav0"
         if not self.mav0.is_dir():
@@ -79,6 +82,7 @@ class EurocDataset:
         self.name = (root.parent.name if root.name == "mav0" else root.name) or "euroc"
         self.camera_name = camera
         self.imu_batch_max = int(imu_batch_max)
+        self.image_decode = ImageDecode(image_mode, int(image_reduce))
         imu = _read_csv(self.mav0 / "imu0" / "data.csv", 7)
         self._imu_ns = imu[:, 0].astype(np.int64) if imu.size else np.zeros(0, np.int64)
         # float64 seconds lose ~0.1 us at epoch scale: keep ns for the index, seconds for records.
@@ -169,12 +173,12 @@ class EurocDataset:
         if not 0 <= i < len(self._frames):
             raise IndexError(f"frame {i} out of range 0..{len(self._frames) - 1}")
         p = self._cam_dir / "data" / self._frames[i]
-        arr = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        arr = decode_buffer(np.fromfile(p, np.uint8), self.image_decode) if p.is_file() else None
         if arr is None:
             raise DataError("image missing or unreadable", str(p), "check the cam0/data folder")
         enc = "bgr8" if arr.ndim == 3 else ("mono16" if arr.dtype == np.uint16 else "mono8")
         return Image(stamp=float(self.cam_t[i]), array=arr, encoding=enc, topic=self.camera_name,
-                     frame_id=self.camera_name)
+                     frame_id=self.camera_name, reduction=self.image_decode.reduce)
 
     def index_at(self, t: float) -> int:
         """Index of the first frame with stamp >= t."""

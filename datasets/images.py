@@ -5,16 +5,25 @@ and Bayer mosaics (rggb/bggr/gbrg/grbg, demosaiced with ``cv2.cvtColor``) become
 padded beyond ``width * channels`` (``step``) are cropped; big-endian mono16 is byte-swapped.
 CompressedImage payloads (JPEG/PNG) are decoded with ``cv2.imdecode``. Arrays are writable
 copies, never views of the message buffer.
+
+Reduced decoding (:class:`ImageDecode`, ``reduce`` = 2, 4 or 8): JPEG in ``gray``/``color`` mode is
+scaled inside libjpeg-turbo (``cv2.IMREAD_REDUCED_*``: the IDCT outputs 8/s x 8/s pixels per 8x8
+block, skipping the full-size IDCT and colour upsampling; output ceil(W/s) x ceil(H/s)); every
+other image (raw, PNG, ``unchanged`` JPEG) is decoded at full size and averaged over s x s blocks
+(``cv2.resize`` INTER_AREA, edge-replicated up to a multiple of s, same output size). Both keep the
+exact pixel-grid relation u_full = s * (u + 0.5) - 0.5, which
+:meth:`lvio.calibration.CameraModel.scaled` turns into intrinsics; ``Image.reduction`` records s.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import cv2
 import numpy as np
 
-from lvio.errors import DataError
+from lvio.errors import ConfigError, DataError
 from lvio.records import Image
 
 # encoding -> (numpy dtype, channels, cv2 conversion to the output or None, output encoding)
@@ -37,6 +46,44 @@ RAW_ENCODINGS: dict[str, tuple[str, int, int | None, str]] = {
 
 ImageMode = Literal["unchanged", "gray", "color"]
 _IMREAD = {"unchanged": cv2.IMREAD_UNCHANGED, "gray": cv2.IMREAD_GRAYSCALE, "color": cv2.IMREAD_COLOR}
+REDUCTIONS = (1, 2, 4, 8)
+# (mode, reduction) -> imdecode flag that scales inside the JPEG decoder
+_IMREAD_REDUCED = {("gray", 2): cv2.IMREAD_REDUCED_GRAYSCALE_2, ("gray", 4): cv2.IMREAD_REDUCED_GRAYSCALE_4,
+                   ("gray", 8): cv2.IMREAD_REDUCED_GRAYSCALE_8, ("color", 2): cv2.IMREAD_REDUCED_COLOR_2,
+                   ("color", 4): cv2.IMREAD_REDUCED_COLOR_4, ("color", 8): cv2.IMREAD_REDUCED_COLOR_8}
+
+
+@dataclass(frozen=True)
+class ImageDecode:
+    """How camera frames are decoded: ``mode`` (``unchanged`` keeps the stored channels, ``gray``
+    gives mono8/mono16, ``color`` bgr8) and ``reduce``, a power-of-two size reduction (1, 2, 4, 8;
+    see the module docstring). The visual front end tracks on ``ImageDecode("gray", 2)``."""
+
+    mode: ImageMode = "unchanged"
+    reduce: int = 1
+
+    def __post_init__(self) -> None:
+        if self.mode not in _IMREAD:
+            raise ConfigError(f"unknown image mode {self.mode!r}", "image_mode", f"use one of {sorted(_IMREAD)}")
+        if self.reduce not in REDUCTIONS:
+            raise ConfigError(f"image reduction {self.reduce!r} is not one of {list(REDUCTIONS)}", "image_reduce",
+                              "use 1 (full size), 2, 4 or 8")
+
+
+def _decode_options(mode: ImageMode | ImageDecode, reduce: int) -> ImageDecode:
+    return mode if isinstance(mode, ImageDecode) else ImageDecode(mode, int(reduce))
+
+
+def reduce_image(arr: np.ndarray, s: int) -> np.ndarray:
+    """Average s x s pixel blocks (INTER_AREA); sizes not divisible by s are edge-replicated up to
+    a multiple of s first, so the output is ceil(H/s) x ceil(W/s) like libjpeg's scaled IDCT."""
+    if s == 1:
+        return arr
+    h, w = arr.shape[:2]
+    ph, pw = -h % s, -w % s
+    if ph or pw:
+        arr = cv2.copyMakeBorder(arr, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
+    return cv2.resize(arr, ((w + pw) // s, (h + ph) // s), interpolation=cv2.INTER_AREA)
 
 
 def _stamp(msg) -> float:
@@ -53,8 +100,10 @@ def _to_mode(arr: np.ndarray, encoding: str, mode: ImageMode) -> tuple[np.ndarra
     return arr, encoding
 
 
-def decode_raw_image(msg, topic: str = "camera", mode: ImageMode = "unchanged") -> Image:
-    """Decode a deserialized sensor_msgs/Image (see module docstring for encodings)."""
+def decode_raw_image(msg, topic: str = "camera", mode: ImageMode | ImageDecode = "unchanged",
+                     reduce: int = 1) -> Image:
+    """Decode a deserialized sensor_msgs/Image (see module docstring for encodings and reduction)."""
+    opts = _decode_options(mode, reduce)
     enc = str(msg.encoding).lower()
     spec = RAW_ENCODINGS.get(enc)
     if spec is None:
@@ -76,25 +125,41 @@ def decode_raw_image(msg, topic: str = "camera", mode: ImageMode = "unchanged") 
     if arr.dtype.byteorder == ">":
         arr = arr.astype("<" + base)
     arr = cv2.cvtColor(arr, conv) if conv is not None else arr.copy()
-    arr, out_enc = _to_mode(arr, out_enc, mode)
-    return Image(stamp=_stamp(msg), array=arr, encoding=out_enc, topic=topic, frame_id=str(msg.header.frame_id))
+    arr, out_enc = _to_mode(arr, out_enc, opts.mode)
+    return Image(stamp=_stamp(msg), array=reduce_image(arr, opts.reduce), encoding=out_enc, topic=topic,
+                 frame_id=str(msg.header.frame_id), reduction=opts.reduce)
 
 
-def decode_compressed_image(msg, topic: str = "camera", mode: ImageMode = "unchanged") -> Image:
-    """Decode a deserialized sensor_msgs/CompressedImage (JPEG or PNG) with cv2.imdecode."""
+def decode_buffer(buf: np.ndarray, opts: ImageDecode) -> np.ndarray | None:
+    """JPEG/PNG bytes -> array (mono or bgr8, alpha dropped), reduced as ``opts`` says; None when
+    OpenCV cannot decode them. cv2.imdecode releases the GIL, so threads decode in parallel."""
+    in_decoder = opts.reduce > 1 and opts.mode != "unchanged" and buf.size > 2 and buf[0] == 0xFF and buf[1] == 0xD8
+    arr = cv2.imdecode(buf, _IMREAD_REDUCED[opts.mode, opts.reduce] if in_decoder else _IMREAD[opts.mode]) \
+        if buf.size else None
+    if arr is None:
+        return None
+    if arr.ndim == 3 and arr.shape[2] == 4:
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGRA2BGR)
+    return arr if in_decoder else reduce_image(arr, opts.reduce)
+
+
+def decode_compressed_image(msg, topic: str = "camera", mode: ImageMode | ImageDecode = "unchanged",
+                            reduce: int = 1) -> Image:
+    """Decode a deserialized sensor_msgs/CompressedImage (JPEG or PNG) with cv2.imdecode; a JPEG in
+    gray/color mode is reduced inside the decoder (see the module docstring)."""
+    opts = _decode_options(mode, reduce)
     fmt = str(msg.format).lower()
     if "compresseddepth" in fmt:
         raise DataError(f"compressedDepth images are not supported (format {msg.format!r})", topic,
                         "record the colour/mono camera topic")
     buf = np.asarray(msg.data, dtype=np.uint8)
-    arr = cv2.imdecode(buf, _IMREAD[mode]) if buf.size else None
+    arr = decode_buffer(buf, opts)
     if arr is None:
         raise DataError(f"could not decode {buf.size}-byte compressed image (format {msg.format!r})", topic,
                         "expected JPEG or PNG data")
-    if arr.ndim == 3 and arr.shape[2] == 4:
-        arr = cv2.cvtColor(arr, cv2.COLOR_BGRA2BGR)
     enc = "bgr8" if arr.ndim == 3 else ("mono16" if arr.dtype == np.uint16 else "mono8")
-    return Image(stamp=_stamp(msg), array=arr, encoding=enc, topic=topic, frame_id=str(msg.header.frame_id))
+    return Image(stamp=_stamp(msg), array=arr, encoding=enc, topic=topic, frame_id=str(msg.header.frame_id),
+                 reduction=opts.reduce)
 
 
 def encode_compressed(arr: np.ndarray, image_format: Literal["jpeg", "png"] = "jpeg",

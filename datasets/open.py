@@ -12,6 +12,7 @@ from lvio.datasets.base import Dataset
 
 from lvio.errors import DataError
 
+IMAGE_OPTIONS = ("image_mode", "image_reduce", "decode_threads")  # camera options of the bag / EuRoC loaders
 SUPPORTED = ("ROS1 .bag", "ROS2 bag folder (metadata.yaml) or its .db3/.mcap", "EuRoC folder (mav0/)",
              "Velodyne .pcap")
 
@@ -42,7 +43,8 @@ def open_dataset(path: str | Path, topics=None, **options) -> Dataset:
     """A :class:`~lvio.datasets.base.Dataset` for ``path``.
 
     ``topics``: a :class:`~lvio.datasets.rosbag.BagTopics` (or ``"lidar=/x,imu=/y"``) for bags;
-    ``options`` go to the loader (e.g. ``image_mode="gray"`` for bags).
+    ``options`` go to the loader, e.g. ``image_mode="gray", image_reduce=2`` (bags and EuRoC:
+    grayscale at half size, what the visual front end uses; see :class:`~lvio.datasets.images.ImageDecode`).
     """
     path = Path(path)
     kind = dataset_kind(path)
@@ -57,7 +59,10 @@ def open_dataset(path: str | Path, topics=None, **options) -> Dataset:
     if kind == "euroc":
         from lvio.datasets.euroc import EurocDataset
 
+        options.pop("decode_threads", None)  # frames are decoded when read, no pool
         return EurocDataset(path, **options)
     from lvio.datasets.pcap import PcapDataset  # the Velodyne pcap loader, imported only when needed
 
+    for key in IMAGE_OPTIONS:  # a LiDAR-only log: how images would be decoded does not apply
+        options.pop(key, None)
     return PcapDataset(path, **options)

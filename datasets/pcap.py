@@ -31,6 +31,7 @@ import numpy as np
 from lvio.datasets.base import TopicInfo
 from lvio.datasets.velodyne import (
     HOUR_US,
+    MAX_SWEEP_S,
     PACKET_SIZE,
     POSITION_PACKET_SIZE,
     RETURN_MODES,
@@ -214,7 +215,9 @@ class SweepIndex:
     first_packet: data-packet ordinal holding the sweep's first firing sequence; stamp: capture
     time of that packet plus the sequence's offset (the decoded stamp is >= this and differs
     only when the first lasers gave no return); last_packet: the packet that completes it;
-    partial / coverage_deg as in the decoder's meta.
+    partial / coverage_deg / capped as in the decoder's meta; decode_from: the packet a decoder
+    must start at to cut this sweep as a full read does (= first_packet, except after a sweep
+    capped at ``max_sweep_s``: the start of the wrap-free run, since the cap counts from there).
     """
 
     first_packet: np.ndarray
@@ -222,17 +225,20 @@ class SweepIndex:
     stamp: np.ndarray
     partial: np.ndarray
     coverage_deg: np.ndarray
+    capped: np.ndarray
+    decode_from: np.ndarray
 
     def __len__(self) -> int:
         return len(self.first_packet)
 
 
 def index_sweeps(buf_az: np.ndarray, mode: np.ndarray, ts_us: np.ndarray, stamps: np.ndarray,
-                 min_partial_deg: float) -> SweepIndex:
+                 min_partial_deg: float, max_sweep_s: float = MAX_SWEEP_S) -> SweepIndex:
     """Sweep boundaries of K packets from their (K, 12) block azimuths, mode bytes and clocks.
 
-    Mirrors :class:`Vlp16Decoder`: a sweep ends where the sequence azimuth falls by > 180 deg
-    or the packet clock jumps by > 1 s; partial sweeps below ``min_partial_deg`` are not counted.
+    Mirrors :class:`Vlp16Decoder`: a sweep ends where the sequence azimuth falls by > 180 deg,
+    the packet clock jumps by > 1 s, or its sequences span ``max_sweep_s`` (capped); partial
+    sweeps below ``min_partial_deg`` are not counted unless capped.
     """
     dual = mode == 0x39
     seq = np.full((len(buf_az), 24), np.nan)
@@ -255,15 +261,36 @@ def index_sweeps(buf_az: np.ndarray, mode: np.ndarray, ts_us: np.ndarray, stamps
     cut = np.flatnonzero(wrap | jump)
     starts = np.concatenate([[0], cut])
     ends = np.concatenate([cut, [len(az)]])
+    seq_abs = ts_us[pkt] + SEQUENCE_US * pos_in_pkt  # as the decoder: us past the hour of each sequence
+    cap_us = max_sweep_s * 1e6
+    long = np.flatnonzero(np.mod(seq_abs[ends - 1] - seq_abs[starts], HOUR_US) >= cap_us)
+    cap_cuts = []  # wrap-free runs longer than max_sweep_s: cut as the decoder does, from each cut on
+    for r in long:
+        a, b = int(starts[r]), int(ends[r])
+        while True:
+            over = np.flatnonzero(np.mod(seq_abs[a:b] - seq_abs[a], HOUR_US) >= cap_us)
+            if not over.size:
+                break
+            a += int(over[0])
+            cap_cuts.append(a)
+    capped_at = np.zeros(len(az), bool)
+    capped_at[cap_cuts] = True
+    cut = np.flatnonzero(wrap | jump | capped_at)
+    starts = np.concatenate([[0], cut])
+    ends = np.concatenate([cut, [len(az)]])
     starts_wrap = np.concatenate([[False], wrap[cut]])
     ends_wrap = np.concatenate([wrap[cut], [False]])
+    capped = np.concatenate([capped_at[cut], [False]])
     cov = np.array([np.ptp(np.unwrap(az[a:b], period=360.0)) for a, b in zip(starts, ends, strict=True)])
     partial = ~(starts_wrap & ends_wrap)
-    keep = ~partial | (cov >= min_partial_deg)
+    keep = ~partial | (cov >= min_partial_deg) | capped
     first = pkt[starts]
     last = np.where(ends < len(az), pkt[np.minimum(ends, len(az) - 1)], pkt[-1])
     stamp = stamps[first] + SEQUENCE_US * 1e-6 * pos_in_pkt[starts]
-    return SweepIndex(first[keep], last[keep], stamp[keep], partial[keep], cov[keep])
+    run = np.maximum.accumulate(np.where(np.concatenate([[True], ~capped_at[cut]]), np.arange(len(starts)), 0))
+    decode_from = first[run]  # a sweep after a cap is cut relative to the start of its run
+    return SweepIndex(first[keep], last[keep], stamp[keep], partial[keep], cov[keep], capped[keep],
+                      decode_from[keep])
 
 
 class PcapDataset:
@@ -276,16 +303,19 @@ class PcapDataset:
     all other traffic, are skipped and counted (``counts``, ``topics()[...].notes``); a data
     packet that is not VLP-16 (product byte, flags) raises :class:`DataError` naming its index
     among the data packets. ``topics()`` counts the sweeps of the index: a sweep without a
-    single valid return is counted but not yielded.
+    single valid return is counted but not yielded. Sweeps capped at ``max_sweep_s`` (no azimuth
+    wrap: a stalled motor) are counted in ``topics()[...].notes["capped_sweeps"]`` and named in
+    ``warnings`` (which ``lvio info`` prints).
     """
 
     def __init__(self, path: str | Path, return_mode: ReturnMode = "strongest", min_range: float = 0.3,
                  max_range: float = 130.0, min_partial_deg: float = 36.0, port: int = VELODYNE_DATA_PORT,
-                 topic: str = "lidar", frame_id: str = "velodyne"):
+                 topic: str = "lidar", frame_id: str = "velodyne", max_sweep_s: float = MAX_SWEEP_S):
         self.path = Path(path)
         self.name = self.path.stem
         self._decoder_args = dict(return_mode=return_mode, min_range=min_range, max_range=max_range,
-                                  min_partial_deg=min_partial_deg, topic=topic, frame_id=frame_id)
+                                  min_partial_deg=min_partial_deg, topic=topic, frame_id=frame_id,
+                                  max_sweep_s=max_sweep_s)
         Vlp16Decoder(**self._decoder_args)  # validate the arguments now
         self.topic = topic
         self.pcap = scan_pcap(self.path)
@@ -312,7 +342,13 @@ class PcapDataset:
         if bad.size:
             raise DataError(f"data packet #{int(bad[0])} has an invalid return-mode byte or azimuth",
                             f"{self.path} at byte {int(off[bad[0]])}", "the capture is corrupt or not a VLP-16")
-        self.sweeps = index_sweeps(az, self.packet_mode, ts, self.packet_stamp, min_partial_deg)
+        self.sweeps = index_sweeps(az, self.packet_mode, ts, self.packet_stamp, min_partial_deg, max_sweep_s)
+        self.warnings: list[str] = []
+        n_cap = int(self.sweeps.capped.sum())
+        if n_cap:
+            t_cap = self.sweeps.stamp[self.sweeps.capped]
+            self.warnings.append(f"{n_cap} sweep(s) closed after {max_sweep_s:g} s without an azimuth wrap "
+                                 f"(motor stalled or turning below 200 rpm), first at {t_cap[0]:.3f} s")
 
     def _gather(self, offsets: np.ndarray, rel: np.ndarray, width: int) -> np.ndarray:
         """Bytes [o + r, o + r + width) for every packet offset o and relative offset r (vectorised)."""
@@ -341,6 +377,7 @@ class PcapDataset:
         modes = {RETURN_MODES[int(m)]: int(n) for m, n in zip(*np.unique(self.packet_mode, return_counts=True),
                                                                strict=True)}
         notes = {**self.counts, "return_modes": modes, "partial_sweeps": int(self.sweeps.partial.sum()),
+                 "capped_sweeps": int(self.sweeps.capped.sum()),
                  "linktype": _LINK_NAMES[self.pcap.header.linktype], "truncated": self.pcap.truncated}
         return {self.topic: TopicInfo(self.topic, "lidar", "velodyne/vlp16-pcap", len(self.sweeps), t0, t1, notes)}
 
@@ -367,7 +404,9 @@ class PcapDataset:
     def _decode(self, lo: int, hi: int, start: float | None, end: float | None,
                 chunk: int = 64) -> Iterator[LidarScan]:
         first = int(self.sweeps.first_packet[lo])
-        q = max(first - 1, 0)  # one packet before: the decoder sees the wrap (or jump) that starts it
+        # one packet before: the decoder sees the wrap (or jump) that starts it; after a capped
+        # sweep, the start of the wrap-free run (the cap counts from there)
+        q = max(int(self.sweeps.decode_from[lo]) - 1, 0)
         last = int(self.sweeps.last_packet[hi - 1])
         dec = Vlp16Decoder(**self._decoder_args, first_index=q)  # errors / meta name the file's packet index
         rel = np.arange(PACKET_SIZE)[None, :]

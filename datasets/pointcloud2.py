@@ -220,9 +220,12 @@ def decode_pointcloud2(msg, topic: str = "lidar", options: CloudOptions | None =
     from numpy.lib.recfunctions import structured_to_unstructured
 
     xyz = np.ascontiguousarray(structured_to_unstructured(arr[["x", "y", "z"]], dtype=np.float32))
-    l1 = np.abs(xyz).sum(axis=1)  # NaN/inf anywhere -> not finite; all three zero -> 0
-    valid = np.isfinite(l1) & (l1 > 0)
     n_raw = int(arr.size)
+    if np.isfinite(xyz.reshape(-1)).all():  # column tests: numpy reduces (N, 3) along axis 1 slowly
+        valid = (xyz[:, 0] != 0) | (xyz[:, 1] != 0) | (xyz[:, 2] != 0)
+    else:
+        l1 = np.abs(xyz).sum(axis=1)  # NaN/inf anywhere -> not finite; all three zero -> 0
+        valid = np.isfinite(l1) & (l1 > 0)
     n_invalid = n_raw - int(np.count_nonzero(valid))
     pts = arr[valid] if n_invalid else arr
     if n_invalid:

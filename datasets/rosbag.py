@@ -10,14 +10,23 @@ Ordering and seeking. Bags are indexed by *receive* time; lvio orders by the *me
 offset d = header stamp - bag time on the first message; ``read(start, end)`` asks the bag's
 index for bag times in [start - d - window, end - d + window] (real random access) and a
 reorder buffer of ``reorder_window_s`` emits measurements in stamp order. Consecutive IMU
-messages are grouped into one :class:`~lvio.records.ImuBatch`. Camera frames are decoded on a
-small thread pool ahead of use (OpenCV releases the GIL).
+messages are grouped into one :class:`~lvio.records.ImuBatch` (sensor_msgs/Imu bytes are read
+at their fixed offsets, without the generic deserializer). Camera frames are submitted to a
+small thread pool as soon as they are read and collected when the reorder buffer releases them
+(``reorder_window_s`` later), so JPEG decoding (cv2.imdecode releases the GIL) runs on the second
+core while this thread parses LiDAR and IMU messages; ``image_mode`` / ``image_reduce`` choose
+colour or gray and a 1/2/4/8 reduction done inside the JPEG decoder
+(:class:`~lvio.datasets.images.ImageDecode`). Header stamps of 0 get the bag receive time
+(counted in :class:`BagStats`).
 
 Damaged files. A message that fails to deserialize or decode is counted in :class:`BagStats`
 and skipped; a damaged record makes the reader skip ahead instead of stopping. A ROS1 bag whose
 index is missing or damaged (e.g. truncated while recording) is read by a sequential scan of
 its chunks (:class:`Ros1Salvage`), and so is an ``.mcap`` file cut short (:class:`McapSalvage`):
-every complete message before the damage is recovered. A cut sqlite3 ``.db3`` is reported.
+every complete message before the damage is recovered; a cut sqlite3 ``.db3`` is read up to its
+first unreadable page (:class:`Db3Salvage`). The recovery readers live in their own modules
+(:mod:`~lvio.datasets.ros1_recovery`, :mod:`~lvio.datasets.mcap_recovery`,
+:mod:`~lvio.datasets.db3_recovery`); message type names are in :mod:`~lvio.datasets.ros_types`.
 """
 
 from __future__ import annotations
@@ -28,13 +37,28 @@ import struct
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from io import BytesIO
 from pathlib import Path
 
 import numpy as np
 from lvio.datasets.base import TopicInfo
-from lvio.datasets.images import ImageMode, decode_compressed_image, decode_raw_image
+from lvio.datasets.db3_recovery import Db3Salvage, expected_message_count
+from lvio.datasets.images import ImageDecode, ImageMode, decode_compressed_image, decode_raw_image
+from lvio.datasets.mcap_recovery import McapSalvage
 from lvio.datasets.pointcloud2 import CloudOptions, decode_pointcloud2
+from lvio.datasets.ros1_recovery import Ros1Salvage
+from lvio.datasets.ros_types import (
+    COMPRESSED,
+    IMAGE,
+    IMU,
+    KIND_OF_TYPE,
+    POINTCLOUD2,
+    TYPE_PREFERENCE,
+    VELODYNE_MSGS,
+    VELODYNE_SCAN,
+    register_velodyne,
+)
+from lvio.datasets.scanned_log import message_compression
+from lvio.datasets.velodyne import HOUR_US
 
 from lvio.calibration import Calibration
 from lvio.errors import ConfigError, DataError
@@ -42,31 +66,6 @@ from lvio.records import ImuBatch, LidarScan, Measurement, SensorKind
 
 log = logging.getLogger(__name__)
 
-POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
-VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
-IMU = "sensor_msgs/msg/Imu"
-IMAGE = "sensor_msgs/msg/Image"
-COMPRESSED = "sensor_msgs/msg/CompressedImage"
-KIND_OF_TYPE: dict[str, SensorKind] = {POINTCLOUD2: "lidar", VELODYNE_SCAN: "lidar", IMU: "imu",
-                                       IMAGE: "camera", COMPRESSED: "camera"}
-# Tie-break between several candidate topics of one kind: earlier types win.
-TYPE_PREFERENCE = [POINTCLOUD2, VELODYNE_SCAN, IMU, IMAGE, COMPRESSED]
-
-# velodyne_msgs (BSD, ros-drivers/velodyne), for bags that carry no message definitions.
-VELODYNE_MSGS = {
-    "velodyne_msgs/msg/VelodynePacket": "builtin_interfaces/Time stamp\nuint8[1206] data\n",
-    "velodyne_msgs/msg/VelodyneScan": "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets\n",
-}
-
-
-def register_velodyne(typestore) -> None:
-    """Add velodyne_msgs/VelodynePacket and VelodyneScan to a rosbags typestore."""
-    from rosbags.typesys import get_types_from_msg
-
-    typs: dict = {}
-    for name, text in VELODYNE_MSGS.items():
-        typs.update(get_types_from_msg(text, name))
-    typestore.register(typs)
 
 
 @dataclass
@@ -97,6 +96,12 @@ class BagStats:
     n_messages: int = 0
     n_corrupt: int = 0
     n_late_dropped: int = 0
+    n_zero_stamps: int = 0  # messages whose header stamp was 0, given the bag's receive time instead
+    zero_stamp_topics: dict[str, int] = field(default_factory=dict)
+    n_capped_sweeps: int = 0  # VelodyneScan sweeps closed at max_sweep_s without an azimuth wrap (stalled motor)
+    # what was counted (bag time ns / sweep stamp), so a message or sweep read twice counts once
+    _zero_seen: set = field(default_factory=set, repr=False)
+    _capped_seen: set = field(default_factory=set, repr=False)
     errors: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)  # not damage, but worth a look (e.g. clocks)
     salvaged: bool = False
@@ -107,355 +112,28 @@ class BagStats:
         if len(self.errors) < 20:
             self.errors.append(text)
 
+    def add_zero_stamp(self, topic: str, t_ns: int) -> bool:
+        """Count a replaced zero stamp (once per message); True for the topic's first one."""
+        if (topic, t_ns) in self._zero_seen:
+            return False
+        self._zero_seen.add((topic, t_ns))
+        self.n_zero_stamps += 1
+        self.zero_stamp_topics[topic] = self.zero_stamp_topics.get(topic, 0) + 1
+        return self.zero_stamp_topics[topic] == 1
 
-class _ScannedLog:
-    """What a salvage reader shares: an in-memory index ``(time ns, conn id, chunk no, offset)`` of
-    every complete message found by a sequential scan, and the subset of AnyReader's interface
-    that :class:`RosbagDataset` uses. Subclasses load chunks and cut payloads out of them."""
+    def zero_stamp_note(self) -> str:
+        """One line for ``lvio info`` ('' when no stamp was replaced)."""
+        if not self.n_zero_stamps:
+            return ""
+        per = ", ".join(f"{t} {n}" for t, n in sorted(self.zero_stamp_topics.items()))
+        return (f"{self.n_zero_stamps} message(s) read had header stamp 0 and got the bag receive time "
+                f"instead ({per}); the driver does not stamp its messages")
 
-    path: Path
-    connections: list
-    typestore: object
-    _index: list[tuple[int, int, int, int]]
-
-    @property
-    def start_time(self) -> int:
-        return self._index[0][0] if self._index else 0
-
-    @property
-    def end_time(self) -> int:
-        return self._index[-1][0] + 1 if self._index else 0
-
-    def _load_chunk(self, no: int) -> bytes:
-        raise NotImplementedError
-
-    def _payload(self, data: bytes, off: int) -> bytes:
-        raise NotImplementedError
-
-    def _chunk(self, no: int) -> bytes:
-        if getattr(self, "_cache", (None,))[0] != no:
-            self._cache = (no, self._load_chunk(no))
-        return self._cache[1]
-
-    def messages(self, connections=(), start: int | None = None, stop: int | None = None):
-        ids = {c.id for c in connections} if connections else {c.id for c in self.connections}
-        byid = {c.id: c for c in self.connections}
-        i0 = 0 if start is None else int(np.searchsorted([e[0] for e in self._index], start, side="left"))
-        for t, cid, chunk_no, off in self._index[i0:]:
-            if stop is not None and t >= stop:
-                return
-            if cid in ids:
-                yield byid[cid], t, self._payload(self._chunk(chunk_no), off)
-
-    def bag_times(self, conn) -> np.ndarray:
-        return np.array([e[0] for e in self._index if e[1] == conn.id], dtype=np.int64)
-
-    def close(self) -> None:
-        self._cache = (-1, b"")
-
-
-class Ros1Salvage(_ScannedLog):
-    """Sequential reader for a ROS1 v2.0 bag whose index is missing or damaged.
-
-    Scans BAGHEADER / CHUNK / CONNECTION / MSGDATA records from the start of the file (the
-    format is documented at wiki.ros.org/Bags/Format/2.0), decompressing chunks (none/bz2/lz4),
-    and keeps an in-memory index of every complete message, so random access still works.
-    Offers the subset of AnyReader's interface that :class:`RosbagDataset` uses.
-    """
-
-    def __init__(self, path: Path):
-        from rosbags.interfaces import (
-            Connection,
-            ConnectionExtRosbag1,
-            MessageDefinition,
-            MessageDefinitionFormat,
-        )
-        from rosbags.rosbag1.reader import Header, ReaderError, RecordType, decompressors
-        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-        from rosbags.typesys.msg import normalize_msgtype
-
-        self.path = path
-        self.note = ""
-        self.typestore = get_typestore(Stores.EMPTY)
-        self._chunks: list[tuple[int, int, str]] = []  # (data pos, available size, compression)
-        self._index: list[tuple[int, int, int, int]] = []  # (time ns, conn id, chunk no, offset)
-        conns: dict[int, Connection] = {}
-        typs: dict = {}
-        size = path.stat().st_size
-        with path.open("rb") as f:
-            if f.read(13) != b"#ROSBAG V2.0\n":
-                raise DataError("not a ROS1 bag (missing '#ROSBAG V2.0' magic)", str(path),
-                                "give a ROS1 .bag, a ROS2 bag folder, an EuRoC folder or a .pcap")
-            pos = 13
-            while pos < size:
-                try:
-                    f.seek(pos)
-                    header = Header.read(f)
-                    dlen = struct.unpack("<L", f.read(4))[0]
-                    op = header.get_uint8("op")
-                    dpos = f.tell()
-                except (ReaderError, struct.error) as exc:
-                    self.note = f"record at byte {pos} of {size} unreadable ({exc}); stopped there"
-                    break
-                avail = min(dlen, size - dpos)
-                if op == RecordType.CHUNK:
-                    comp = header.get_string("compression")
-                    if avail < dlen and comp != "none":
-                        self.note = f"compressed chunk at byte {pos} is truncated ({avail} of {dlen} bytes)"
-                        break
-                    f.seek(dpos)
-                    data = decompressors[comp](f.read(avail))
-                    self._chunks.append((dpos, avail, comp))
-                    self._scan_chunk(data, len(self._chunks) - 1, conns, Header, RecordType)
-                    if avail < dlen:
-                        self.note = f"last chunk truncated at byte {size} (chunk needs {dpos + dlen})"
-                        break
-                elif op == RecordType.CONNECTION:
-                    self._add_conn(header, f.read(avail), conns)
-                pos = dpos + dlen
-        for c in conns.values():
-            if c.msgdef.data:
-                typs.update(get_types_from_msg(c.msgdef.data, normalize_msgtype(c.msgtype)))
-        self.typestore.register(typs)
-        counts: dict[int, int] = {}
-        for _, cid, _, _ in self._index:
-            counts[cid] = counts.get(cid, 0) + 1
-        self.connections = [
-            Connection(c.id, c.topic, normalize_msgtype(c.msgtype), MessageDefinition(MessageDefinitionFormat.MSG,
-                       c.msgdef.data), c.digest, counts.get(c.id, 0), ConnectionExtRosbag1(None, None), self)
-            for c in conns.values()
-        ]
-        self._index.sort()
-        self._Header = Header
-        self._decompressors = decompressors
-        self._cache: tuple[int, bytes] = (-1, b"")
-
-    def _add_conn(self, header, data: bytes, conns: dict) -> None:
-        from rosbags.interfaces import (
-            Connection,
-            ConnectionExtRosbag1,
-            MessageDefinition,
-            MessageDefinitionFormat,
-        )
-
-        cid = header.get_uint32("conn")
-        if cid in conns:
-            return
-        hdr = self._parse_fields(data)
-        conns[cid] = Connection(cid, header.get_string("topic"), hdr.get("type", ""),
-                                MessageDefinition(MessageDefinitionFormat.MSG, hdr.get("message_definition", "")),
-                                hdr.get("md5sum", ""), 0, ConnectionExtRosbag1(None, None), self)
-
-    @staticmethod
-    def _parse_fields(data: bytes) -> dict[str, str]:
-        out, pos = {}, 0
-        while pos + 4 <= len(data):
-            n = struct.unpack_from("<L", data, pos)[0]
-            name, _, value = data[pos + 4: pos + 4 + n].partition(b"=")
-            out[name.decode(errors="replace")] = value.decode(errors="replace")
-            pos += 4 + n
-        return out
-
-    def _scan_chunk(self, data: bytes, chunk_no: int, conns: dict, Header, RecordType) -> None:
-        bio = BytesIO(data)
-        pos = 0
-        while pos < len(data):
-            try:
-                bio.seek(pos)
-                header = Header.read(bio)
-                dlen = struct.unpack("<L", bio.read(4))[0]
-            except Exception:  # noqa: BLE001 - a torn record at the end of a truncated chunk
-                return
-            dpos = bio.tell()
-            if dpos + dlen > len(data):
-                return
-            op = header.get_uint8("op")
-            if op == RecordType.CONNECTION:
-                self._add_conn(header, data[dpos: dpos + dlen], conns)
-            elif op == RecordType.MSGDATA:
-                self._index.append((header.get_time("time"), header.get_uint32("conn"), chunk_no, pos))
-            pos = dpos + dlen
-
-    def _load_chunk(self, no: int) -> bytes:
-        dpos, avail, comp = self._chunks[no]
-        with self.path.open("rb") as f:
-            f.seek(dpos)
-            return self._decompressors[comp](f.read(avail))
-
-    def _payload(self, data: bytes, off: int) -> bytes:
-        bio = BytesIO(data)
-        bio.seek(off)
-        self._Header.read(bio)
-        n = struct.unpack("<L", bio.read(4))[0]
-        return bio.read(n)
-
-    def deserialize(self, raw: bytes, msgtype: str):
-        return self.typestore.deserialize_ros1(raw, msgtype)
-
-
-class McapSalvage(_ScannedLog):
-    """Sequential reader for a ROS2 ``.mcap`` file cut short (no summary, no footer).
-
-    Scans Schema (0x03), Channel (0x04), Message (0x05) and Chunk (0x06) records from the start
-    (mcap.dev/spec), decompressing chunks with rosbags' own decompressors, and keeps every
-    complete message. Message definitions come from the schemas (ros2msg / ros2idl).
-    """
-
-    def __init__(self, path: Path, message_compression: str = ""):
-        from rosbags.interfaces import Connection, ConnectionExtRosbag2
-        from rosbags.rosbag2.storage_mcap import DECOMPRESSORS, Schema, get_msgdef
-        from rosbags.typesys import Stores, get_typestore
-
-        self.path, self.note = path, ""
-        self._decompress = DECOMPRESSORS
-        if message_compression not in ("", "zstd"):
-            raise DataError(f"message compression {message_compression!r} is not supported", str(path))
-        self._zstd = message_compression == "zstd"  # metadata.yaml compression_mode: message
-        self._chunks: list[tuple[int, int, str, int]] = []  # (records pos, size, compression, raw size)
-        self._index = []
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, tuple[str, int]] = {}  # id -> (topic, schema id)
-        size = path.stat().st_size
-        with path.open("rb") as f:
-            if f.read(8) != b"\x89MCAP0\r\n":
-                raise DataError("not an mcap file (bad magic)", str(path), "give a complete ROS2 bag folder")
-            pos = 8
-            while pos + 9 <= size:
-                f.seek(pos)
-                op, n = struct.unpack("<BQ", f.read(9))
-                cut = pos + 9 + n > size
-                if cut and op != 0x06:
-                    self.note = f"record at byte {pos} needs {n} bytes, the file ends at {size}: stopped there"
-                    break
-                if op == 0x06:
-                    head = f.read(32)
-                    clen = struct.unpack_from("<I", head, 28)[0] if len(head) == 32 else 0
-                    comp = f.read(clen).decode(errors="replace")
-                    tail = f.read(8)
-                    if len(tail) < 8 or (cut and comp != ""):
-                        self.note = f"compressed chunk at byte {pos} is cut short by the end of the file"
-                        break
-                    (rlen,) = struct.unpack("<Q", tail)
-                    rpos = f.tell()
-                    raw_size = struct.unpack_from("<Q", head, 16)[0]
-                    if cut:  # an uncompressed chunk: its complete leading records are still good
-                        rlen = raw_size = size - rpos
-                        self.note = f"last chunk cut at byte {size}; its complete messages are kept"
-                    self._chunks.append((rpos, rlen, comp, raw_size))
-                    self._scan(self._load_chunk(len(self._chunks) - 1), len(self._chunks) - 1, schemas, channels)
-                    if cut:
-                        break
-                elif op in (0x03, 0x04, 0x05):
-                    self._scan(bytes([op]) + struct.pack("<Q", n) + f.read(n), -1, schemas, channels, base=pos)
-                elif op == 0x02:  # footer: the file was complete after all
-                    break
-                pos += 9 + n
-        store = get_typestore(Stores.ROS2_HUMBLE)
-        register_velodyne(store)
-        self.typestore = store
-        counts: dict[int, int] = {}
-        for _, cid, _, _ in self._index:
-            counts[cid] = counts.get(cid, 0) + 1
-        self.connections = []
-        for cid, (topic, sid) in channels.items():
-            sch = schemas.get(sid)
-            if sch is None:
-                continue
-            try:
-                _register_msgdef(store, sch.name, get_msgdef(sch))
-            except Exception as exc:  # noqa: BLE001 - keep the other topics readable
-                self.note += f"; schema {sch.name} unusable ({exc})"
-                continue
-            self.connections.append(Connection(cid, topic, sch.name, get_msgdef(sch), "", counts.get(cid, 0),
-                                               ConnectionExtRosbag2("cdr", []), self))
-        self._index.sort()
-
-    def _scan(self, data: bytes, chunk_no: int, schemas: dict, channels: dict, base: int = 0) -> None:
-        from rosbags.rosbag2.storage_mcap import Schema
-
-        pos = 0
-        while pos + 9 <= len(data):
-            op, n = struct.unpack_from("<BQ", data, pos)
-            body = pos + 9
-            if body + n > len(data):
-                return
-            if op == 0x03:
-                sid, = struct.unpack_from("<H", data, body)
-                name, q = _mcap_str(data, body + 2)
-                enc, q = _mcap_str(data, q)
-                text, _ = _mcap_str(data, q)
-                schemas[sid] = Schema(sid, name, enc, text)
-            elif op == 0x04:
-                cid, sid = struct.unpack_from("<HH", data, body)
-                topic, _ = _mcap_str(data, body + 4)
-                channels[cid] = (topic, sid)
-            elif op == 0x05:
-                cid, _, t = struct.unpack_from("<HIQ", data, body)
-                self._index.append((t, cid, chunk_no, base + pos))
-            pos = body + n
-
-    def _load_chunk(self, no: int) -> bytes:
-        if no < 0:  # messages outside chunks: payloads are read from the file itself
-            return b""
-        rpos, rlen, comp, raw_size = self._chunks[no]
-        with self.path.open("rb") as f:
-            f.seek(rpos)
-            return self._decompress[comp](f.read(rlen), raw_size)
-
-    def _payload(self, data: bytes, off: int) -> bytes:
-        if not data:  # a message record outside any chunk: read it from the file
-            with self.path.open("rb") as f:
-                f.seek(off)
-                data, off = f.read(9), 0
-                data += f.read(struct.unpack_from("<Q", data, 1)[0])
-        (n,) = struct.unpack_from("<Q", data, off + 1)
-        raw = data[off + 9 + 22: off + 9 + n]
-        return self._decompress["zstd"](raw, 0) if self._zstd else raw
-
-    def deserialize(self, raw: bytes, msgtype: str):
-        return self.typestore.deserialize_cdr(raw, msgtype)
-
-
-def _mcap_str(data: bytes, pos: int) -> tuple[str, int]:
-    (n,) = struct.unpack_from("<I", data, pos)
-    return data[pos + 4: pos + 4 + n].decode(), pos + 4 + n
-
-
-def _message_compression(folder: Path) -> str:
-    """'zstd' when a ROS2 bag's metadata.yaml says messages are compressed one by one, else ''."""
-    import yaml
-
-    try:
-        meta = yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    except Exception:  # noqa: BLE001 - no usable metadata: assume uncompressed messages
-        return ""
-    if str(meta.get("compression_mode", "")).lower() == "message":
-        return str(meta.get("compression_format", "") or "")
-    return ""
-
-
-def _register_msgdef(store, msgtype: str, msgdef) -> None:
-    """Register a connection's message definition (MSG or IDL text) in a typestore, as AnyReader does."""
-    from rosbags.interfaces import MessageDefinitionFormat
-    from rosbags.typesys import get_types_from_idl, get_types_from_msg
-
-    if msgdef.format == MessageDefinitionFormat.MSG:
-        store.register(get_types_from_msg(msgdef.data, msgtype))
-    elif msgdef.format == MessageDefinitionFormat.IDL:
-        sep = "=" * 80 + "\n"
-        parts = msgdef.data.split(sep)[1:] if msgdef.data.startswith(f"{sep}IDL: ") else [None, msgdef.data]
-        typs: dict = {}
-        for part in parts:
-            if part is None:
-                continue
-            text = part.split("\n", 1)[1] if part.startswith("IDL: ") else part
-            typs.update(get_types_from_idl(text))
-        store.register(typs)
 
 
 def _open_reader(path: Path, stats: BagStats):
-    """An open AnyReader, or a salvage reader (:class:`Ros1Salvage`, :class:`McapSalvage`) for a
-    ROS1 bag whose index is damaged or an mcap file cut short."""
+    """An open AnyReader, or a salvage reader (:class:`Ros1Salvage`, :class:`McapSalvage`,
+    :class:`Db3Salvage`) for a ROS1 bag whose index is damaged, an mcap or a db3 file cut short."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
@@ -470,17 +148,24 @@ def _open_reader(path: Path, stats: BagStats):
             register_velodyne(reader.typestore)
         return reader
     except Exception as exc:  # noqa: BLE001 - rosbags raises many types for a damaged file
-        mcaps = sorted(path.glob("*.mcap")) if path.is_dir() else []
-        if not is_ros1 and len(mcaps) != 1:
+        files = sorted(f for f in path.iterdir() if f.suffix in (".mcap", ".db3")) if path.is_dir() else []
+        if not is_ros1 and len(files) != 1:
             raise DataError(f"cannot open ROS2 bag ({exc.__class__.__name__}: {exc})", str(path),
                             "check the folder holds metadata.yaml and a complete .db3/.mcap file") from None
-        salvage = Ros1Salvage(path) if is_ros1 else McapSalvage(mcaps[0], _message_compression(path))
+        if is_ros1:
+            salvage = Ros1Salvage(path)
+        elif files[0].suffix == ".mcap":
+            salvage = McapSalvage(files[0], message_compression(path))
+        else:
+            salvage = Db3Salvage(files[0], message_compression(path), expected_message_count(path))
         if not salvage._index:
+            salvage.close()
             raise DataError(f"bag unreadable ({exc}); no complete message found"
                             + (f": {salvage.note}" if salvage.note else ""), str(path),
                             "the file is truncated or not a bag; re-record (ROS1: try 'rosbag reindex')") from None
         stats.salvaged = True
-        stats.salvage_note = f"index unreadable ({exc}); recovered {len(salvage._index)} messages by scanning" + (
+        what = "database" if isinstance(salvage, Db3Salvage) else "index"
+        stats.salvage_note = f"{what} unreadable ({exc}); recovered {len(salvage._index)} messages by scanning" + (
             f"; {salvage.note}" if salvage.note else "")
         log.warning("%s: %s", path, stats.salvage_note)
         return salvage
@@ -488,6 +173,33 @@ def _open_reader(path: Path, stats: BagStats):
 
 def _stamp(msg) -> float:
     return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+_VEC6 = struct.Struct("<3d72x3d")  # angular_velocity, its covariance (skipped), linear_acceleration
+
+
+def _imu_row(raw, ros1: bool) -> tuple | None:
+    """(stamp, wx, wy, wz, ax, ay, az) straight from a serialized sensor_msgs/Imu, or None when the
+    bytes do not have its fixed layout (then the generic deserializer runs). ROS1: seq, stamp,
+    frame_id, 4 + 9 + 3 + 9 + 3 + 9 float64; CDR (little-endian encapsulation only): stamp,
+    frame_id (NUL-terminated), padding to 8 bytes, the same 37 float64 (7 after it: 296 bytes)."""
+    if ros1:
+        if len(raw) < 16:
+            return None
+        n = _U32.unpack_from(raw, 12)[0]
+        sec, nsec = _STAMP.unpack_from(raw, 4)
+        pos = 16 + n
+    else:
+        if len(raw) < 16 or raw[1] != 1:
+            return None
+        n = _U32.unpack_from(raw, 12)[0]
+        sec, nsec = _STAMP.unpack_from(raw, 4)
+        pos = 4 + ((12 + n + 7) & ~7)  # float64 alignment is relative to the CDR body
+    if len(raw) != pos + 296:
+        return None
+    return (sec + nsec * 1e-9, *_VEC6.unpack_from(raw, pos + 104))
 
 
 @dataclass
@@ -508,13 +220,20 @@ class RosbagDataset:
     """A ROS1 or ROS2 bag as an lvio Dataset (see the module docstring).
 
     ``imu_batch_max``: IMU samples per ImuBatch at most; ``reorder_window_s``: how far header
-    stamps may lag bag times; ``image_mode``: ``unchanged`` / ``gray`` / ``color``;
-    ``decode_threads``: image decoding threads (0 = decode inline).
+    stamps may lag bag times; ``image_mode``: ``unchanged`` / ``gray`` / ``color`` and
+    ``image_reduce``: 1, 2, 4, 8 (:class:`~lvio.datasets.images.ImageDecode`; ``Image.reduction``
+    records it); ``decode_threads``: image decoding threads (0 = decode inline).
+
+    Header stamps of 0 (drivers that never fill them) are replaced by the bag's receive time,
+    counted in ``stats`` (``n_zero_stamps``, per topic) and logged once per topic. For a
+    PointCloud2 with relative point times the receive time is taken as the sweep's last point,
+    so the stamp (sweep start) becomes receive time - sweep duration.
     """
 
     def __init__(self, path: str | Path, topics: BagTopics | None = None, *, imu_batch_max: int = 200,
-                 reorder_window_s: float = 1.0, image_mode: ImageMode = "unchanged", decode_threads: int = 2,
-                 cloud_options: CloudOptions | None = None, velodyne_return_mode: str = "strongest"):
+                 reorder_window_s: float = 1.0, image_mode: ImageMode = "unchanged", image_reduce: int = 1,
+                 decode_threads: int = 2, cloud_options: CloudOptions | None = None,
+                 velodyne_return_mode: str = "strongest"):
         self.path = Path(path)
         if not self.path.exists():
             raise DataError("bag not found", str(self.path), "check the path")
@@ -522,6 +241,7 @@ class RosbagDataset:
         self.stats = BagStats()
         self.imu_batch_max = int(imu_batch_max)
         self.reorder_window_s = float(reorder_window_s)
+        self.image_decode = ImageDecode(image_mode, int(image_reduce))
         self.image_mode: ImageMode = image_mode
         self.decode_threads = int(decode_threads)
         self.cloud_options = cloud_options or CloudOptions()
@@ -597,12 +317,34 @@ class RosbagDataset:
     def _deserialize(self, raw, msgtype: str):
         return self._reader.deserialize(raw, msgtype)
 
-    def _measurement_stamp(self, s: _Stream, msg) -> float:
+    def _fix_zero_stamp(self, s: _Stream, msg, t_ns: int, count: bool = True) -> bool:
+        """Header stamp 0 -> the bag receive time ``t_ns`` (in place); counted when ``count``."""
+        st = msg.header.stamp
+        if st.sec != 0 or st.nanosec != 0:
+            return False
+        st.sec, st.nanosec = divmod(int(t_ns), 1_000_000_000)
+        if count and self.stats.add_zero_stamp(s.topic, t_ns):
+            log.warning("%s: %s has header stamps of 0: using the bag receive time instead (counted in stats)",
+                        self.path.name, s.topic)
+        return True
+
+    def _cloud(self, s: _Stream, msg, t_ns: int, count: bool = True) -> LidarScan:
+        zero = self._fix_zero_stamp(s, msg, t_ns, count)
+        scan = decode_pointcloud2(msg, s.topic, self.cloud_options)
+        if zero and scan.t_offset is not None and not scan.meta.get("time_absolute"):
+            scan = replace(scan, stamp=scan.stamp - scan.duration)  # receive time = the sweep's last point
+        return scan
+
+    def _measurement_stamp(self, s: _Stream, msg, t_ns: int) -> float:
         if s.msgtype == VELODYNE_SCAN:
             p = msg.packets[0] if len(msg.packets) else None
-            return p.stamp.sec + p.stamp.nanosec * 1e-9 if p is not None else _stamp(msg)
+            if p is not None and (p.stamp.sec or p.stamp.nanosec):
+                return p.stamp.sec + p.stamp.nanosec * 1e-9
+            self._fix_zero_stamp(s, msg, t_ns, count=False)
+            return t_ns * 1e-9 if p is not None else _stamp(msg)
         if s.msgtype == POINTCLOUD2:
-            return decode_pointcloud2(msg, s.topic, self.cloud_options).stamp
+            return self._cloud(s, msg, t_ns, count=False).stamp
+        self._fix_zero_stamp(s, msg, t_ns, count=False)
         return _stamp(msg)
 
     def _probe(self, s: _Stream) -> None:
@@ -618,7 +360,7 @@ class RosbagDataset:
             lo = max(end_ns - w, self._reader.start_time)
             for item in self._messages(s.conns, start=lo):
                 try:
-                    last = (self._measurement_stamp(s, self._deserialize(item[2], s.msgtype)), item[1])
+                    last = (self._measurement_stamp(s, self._deserialize(item[2], s.msgtype), item[1]), item[1])
                 except Exception:  # noqa: BLE001 - counted by read(); a probe only needs a good one
                     continue
             if lo <= self._reader.start_time:
@@ -629,7 +371,7 @@ class RosbagDataset:
     def _first_valid(self, it, s: _Stream):
         for k, (_, t_ns, raw) in enumerate(it):
             try:
-                return self._measurement_stamp(s, self._deserialize(raw, s.msgtype)), t_ns * 1e-9
+                return self._measurement_stamp(s, self._deserialize(raw, s.msgtype), t_ns), t_ns * 1e-9
             except Exception:  # noqa: BLE001
                 if k > 100:
                     return None
@@ -742,7 +484,16 @@ class RosbagDataset:
                 s = by_conn[id(conn)]
                 self.stats.n_messages += 1
                 try:
-                    items = self._decode(s, self._deserialize(raw, s.msgtype), decoders)
+                    row = _imu_row(raw, self._is_ros1) if s.kind == "imu" else None
+                    if row is not None:  # the fixed sensor_msgs/Imu layout, read without deserializing
+                        if row[0] == 0.0:
+                            row = (t_ns * 1e-9, *row[1:])
+                            if self.stats.add_zero_stamp(s.topic, t_ns):
+                                log.warning("%s: %s has header stamps of 0: using the bag receive time instead",
+                                            self.path.name, s.topic)
+                        items = [(row[0], "imu", row)]
+                    else:
+                        items = self._decode(s, self._deserialize(raw, s.msgtype), decoders, t_ns)
                 except Exception as exc:  # noqa: BLE001 - counted, reported by `lvio info`
                     self.stats.add_error(f"{s.topic} @ {t_ns * 1e-9:.3f}: {exc.__class__.__name__}: {exc}")
                     continue
@@ -755,10 +506,10 @@ class RosbagDataset:
                     if kind == "camera":
                         fn, msg, topic = payload
                         if pool is not None:
-                            payload = pool.submit(fn, msg, topic, self.image_mode)
+                            payload = pool.submit(fn, msg, topic, self.image_decode)
                         else:
                             try:
-                                payload = fn(msg, topic, self.image_mode)
+                                payload = fn(msg, topic, self.image_decode)
                             except Exception as exc:  # noqa: BLE001 - a corrupt frame is counted
                                 self.stats.add_error(f"{topic} @ {stamp:.3f}: {exc}")
                                 continue
@@ -770,7 +521,7 @@ class RosbagDataset:
                     emitted_until = item[0]
                     yield from emit(item)
             for topic, dec in decoders.items():
-                for scan in dec.flush():
+                for scan in self._count_capped(dec.flush()):
                     if lo <= scan.stamp < hi and scan.stamp >= emitted_until:
                         heapq.heappush(heap, (scan.stamp, seq, "lidar", replace(scan, topic=topic)))
                         seq += 1
@@ -784,13 +535,15 @@ class RosbagDataset:
             if pool is not None:
                 pool.shutdown(wait=False, cancel_futures=True)
 
-    def _decode(self, s: _Stream, msg, decoders: dict) -> list[tuple]:
+    def _decode(self, s: _Stream, msg, decoders: dict, t_ns: int) -> list[tuple]:
+        if s.msgtype != VELODYNE_SCAN:
+            if s.msgtype == POINTCLOUD2:
+                scan = self._cloud(s, msg, t_ns)
+                return [(scan.stamp, "lidar", scan)]
+            self._fix_zero_stamp(s, msg, t_ns)
         if s.kind == "imu":
             w, a = msg.angular_velocity, msg.linear_acceleration
             return [(_stamp(msg), "imu", (_stamp(msg), w.x, w.y, w.z, a.x, a.y, a.z))]
-        if s.msgtype == POINTCLOUD2:
-            scan = decode_pointcloud2(msg, s.topic, self.cloud_options)
-            return [(scan.stamp, "lidar", scan)]
         if s.msgtype == VELODYNE_SCAN:
             dec = decoders.get(s.topic)
             if dec is None:
@@ -799,16 +552,33 @@ class RosbagDataset:
                 dec = decoders[s.topic] = Vlp16Decoder(return_mode=self.velodyne_return_mode)
             datas = [bytes(p.data) for p in msg.packets]
             stamps = [p.stamp.sec + p.stamp.nanosec * 1e-9 for p in msg.packets]
+            if 0.0 in stamps:  # unstamped packets: the receive time is the last packet's, the others
+                # are placed before it by their own microsecond clocks (bytes 1200..1203)
+                us = np.array([int.from_bytes(d[1200:1204], "little") if len(d) >= 1204 else 0 for d in datas])
+                back = np.mod(us[-1] - us, HOUR_US) * 1e-6
+                stamps = [t if t != 0.0 else t_ns * 1e-9 - b for t, b in zip(stamps, back.tolist(), strict=True)]
+                if self.stats.add_zero_stamp(s.topic, t_ns):
+                    log.warning("%s: %s has packet stamps of 0: using the bag receive time instead",
+                                self.path.name, s.topic)
             out: list[LidarScan] = []
             if hasattr(dec, "add_packets"):  # batched decoding of the whole message
                 out = dec.add_packets(datas, stamps)
             else:
                 for data, t in zip(datas, stamps, strict=True):
                     out += dec.add_packet(data, t)
+            self._count_capped(out)
             return [(sc.stamp, "lidar", replace(sc, topic=s.topic, frame_id=str(msg.header.frame_id)))
                     for sc in out]
         fn = decode_compressed_image if s.msgtype == COMPRESSED else decode_raw_image
         return [(_stamp(msg), "camera", (fn, msg, s.topic))]  # decoded by _read once inside [start, end)
+
+    def _count_capped(self, scans: list[LidarScan]) -> list[LidarScan]:
+        capped = [sc for sc in scans if sc.meta.get("capped") and sc.stamp not in self.stats._capped_seen]
+        if capped and not self.stats.n_capped_sweeps:
+            log.warning("%s: %s", self.path.name, capped[0].meta["notes"][0])
+        self.stats._capped_seen.update(sc.stamp for sc in capped)
+        self.stats.n_capped_sweeps += len(capped)
+        return scans
 
     def close(self) -> None:
         try:
@@ -823,4 +593,6 @@ class RosbagDataset:
         self.close()
 
 
-__all__ = ["BagStats", "BagTopics", "Ros1Salvage", "RosbagDataset", "register_velodyne"]
+__all__ = ["COMPRESSED", "IMAGE", "IMU", "KIND_OF_TYPE", "POINTCLOUD2", "TYPE_PREFERENCE", "VELODYNE_MSGS",
+           "VELODYNE_SCAN", "BagStats", "BagTopics", "Db3Salvage", "McapSalvage", "Ros1Salvage", "RosbagDataset",
+           "register_velodyne"]

@@ -41,6 +41,10 @@ Sweeps are cut where the azimuth of consecutive firing sequences falls by more t
 ROS packet stamp, taken as the time of the packet's first firing) sets the clock once per
 sweep; within the sweep the packets' own microsecond timestamps give the relative times (the
 hour wrap is handled; a jump of more than 1 s closes the sweep as partial and re-anchors).
+A motor that stalls (constant azimuth) or turns too slowly never wraps: a sweep is therefore
+closed once its firing sequences span ``max_sweep_s`` (default 0.3 s: 1.5x the slowest VLP-16
+rotation, 300 rpm = 0.2 s, so a real turn is never cut) and emitted with ``meta["capped"]``,
+whatever its azimuth coverage, and counted in ``DecoderStats.n_capped``.
 """
 
 from __future__ import annotations
@@ -65,6 +69,7 @@ BLOCK_US = 2 * SEQUENCE_US  # 110.592 us: two sequences per block
 DISTANCE_RES_M = 0.002
 BLOCK_FLAG = 0xEEFF  # bytes FF EE read little-endian
 HOUR_US = 3_600_000_000
+MAX_SWEEP_S = 0.3  # a sweep without an azimuth wrap is closed after this long (300 rpm turn = 0.2 s)
 
 #: Laser elevation (deg) by laser id (channel order in a firing sequence), VLP-16 manual table.
 ELEVATION_DEG = np.array([-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13, -1, 15], dtype=np.float64)
@@ -329,6 +334,7 @@ class DecoderStats:
     n_dropped_zero: int = 0  # zero-range (no return) points in emitted sweeps
     n_dropped_range: int = 0  # returns outside [min_range, max_range] in emitted sweeps
     n_time_jumps: int = 0  # packet-clock jumps > 1 s that closed a sweep early
+    n_capped: int = 0  # sweeps closed at max_sweep_s without an azimuth wrap (stalled / slow motor)
     return_modes: dict = field(default_factory=dict)  # packet return mode -> packet count
 
 
@@ -374,11 +380,13 @@ class Vlp16Decoder:
     ``LidarScan.meta``: n_packets, first_packet (stream index of the sweep's first packet),
     return_mode (asked), packet_return_mode (sent), product_byte, rpm (azimuth span / time span),
     coverage_deg, n_dropped (zero range: no return), n_out_of_range, n_raw (returns decoded),
-    n_invalid (n_dropped + n_out_of_range), partial, starts_at_wrap, ends_at_wrap.
+    n_invalid (n_dropped + n_out_of_range), partial, starts_at_wrap, ends_at_wrap, capped (closed
+    at ``max_sweep_s`` without a wrap: emitted whatever its coverage, ``notes`` says why).
     """
 
     def __init__(self, return_mode: ReturnMode = "strongest", min_range: float = 0.3, max_range: float = 130.0,
-                 min_partial_deg: float = 36.0, topic: str = "lidar", frame_id: str = "velodyne", first_index: int = 0):
+                 min_partial_deg: float = 36.0, topic: str = "lidar", frame_id: str = "velodyne", first_index: int = 0,
+                 max_sweep_s: float = MAX_SWEEP_S):
         if return_mode not in ("strongest", "last", "dual"):
             raise DataError(f"unknown return_mode '{return_mode}'", "Vlp16Decoder", "use strongest, last or dual")
         if not 0.0 <= min_range < max_range:
@@ -387,6 +395,10 @@ class Vlp16Decoder:
         self.return_mode: ReturnMode = return_mode
         self.min_range, self.max_range = float(min_range), float(max_range)
         self.min_partial_deg = float(min_partial_deg)
+        if not max_sweep_s > 0.0:
+            raise DataError(f"max_sweep_s {max_sweep_s} must be positive", "Vlp16Decoder", "the default is 0.3 s")
+        self.max_sweep_s = float(max_sweep_s)
+        self._sweep_t0_us: float | None = None  # first firing of the open sweep, us past the hour
         self.topic, self.frame_id = topic, frame_id
         self.stats = DecoderStats()
         self._index = int(first_index)  # stream index of the next packet (names packets in errors and meta)
@@ -515,25 +527,35 @@ class Vlp16Decoder:
         sel = np.flatnonzero(ok)
         valid = _Valid(pk.xyz[sel], pk.reflectivity[sel].astype(np.float32), pk.ring[sel], pk.packet[sel],
                        pk.t_us[sel] * 1e-6, pk.sequence[sel])
-        pt_bounds = np.searchsorted(pk.sequence, bounds)
-        ok_bounds = np.searchsorted(valid.sequence, bounds)
         n_zero = np.concatenate([[0], np.cumsum(zero)])
         n_ok = np.concatenate([[0], np.cumsum(ok)])
+        seq_abs = pk.timestamp_us[pk.seq_packet] + pk.seq_t_us  # us past the hour of every sequence
+        cap_us = self.max_sweep_s * 1e6
         for k in range(len(bounds) - 1):
             if k > 0:  # the azimuth wrapped before sequence bounds[k]
                 self._emit(out, ends_at_wrap=True)
                 self._starts_at_wrap = True
-            if bounds[k + 1] > bounds[k]:
-                a, b = int(pt_bounds[k]), int(pt_bounds[k + 1])
-                nz, nk = int(n_zero[b] - n_zero[a]), int(n_ok[b] - n_ok[a])
-                self._add_piece(pk, valid, stamps, idx, bounds[k], bounds[k + 1],
-                                slice(ok_bounds[k], ok_bounds[k + 1]), nz, (b - a) - nz - nk)
+            s0, s1 = bounds[k], bounds[k + 1]
+            while s0 < s1:  # cut where the open sweep reaches max_sweep_s (a stalled motor never wraps)
+                t0 = self._sweep_t0_us if self._anchor is not None else seq_abs[s0]
+                over = np.flatnonzero(np.mod(seq_abs[s0:s1] - t0, HOUR_US) >= cap_us)
+                c = s0 + int(over[0]) if over.size else s1
+                if c > s0:
+                    a, b = np.searchsorted(pk.sequence, [s0, c])
+                    nz, nk = int(n_zero[b] - n_zero[a]), int(n_ok[b] - n_ok[a])
+                    self._add_piece(pk, valid, stamps, idx, s0, c, slice(*np.searchsorted(valid.sequence, [s0, c])),
+                                    nz, int(b - a) - nz - nk)
+                if c == s1:
+                    break
+                self._emit(out, ends_at_wrap=False, capped=True)
+                s0 = c
 
     def _add_piece(self, pk: Vlp16Packets, valid: _Valid, stamps: np.ndarray, idx: np.ndarray, s0: int, s1: int,
                    pts: slice, n_zero: int, n_range: int) -> None:
         p0, p1 = int(pk.seq_packet[s0]), int(pk.seq_packet[s1 - 1])
         if self._anchor is None:
             self._anchor = (float(stamps[p0]), int(pk.timestamp_us[p0]))
+            self._sweep_t0_us = float(pk.timestamp_us[p0] + pk.seq_t_us[s0])
             self._anchor_index = int(idx[p0])
         base_s = ((pk.timestamp_us - self._anchor[1]) % HOUR_US) * 1e-6  # per packet
         self._pieces.append(_Piece(
@@ -542,7 +564,7 @@ class Vlp16Decoder:
             seq_az=pk.seq_azimuth[s0:s1], seq_t=base_s[pk.seq_packet[s0:s1]] + pk.seq_t_us[s0:s1] * 1e-6,
             n_packets=p1 - p0 + 1, n_zero=n_zero, n_range=n_range))
 
-    def _emit(self, out: list[LidarScan], ends_at_wrap: bool) -> None:
+    def _emit(self, out: list[LidarScan], ends_at_wrap: bool, capped: bool = False) -> None:
         pieces, anchor, starts = self._pieces, self._anchor, self._starts_at_wrap
         self._pieces, self._anchor, self._starts_at_wrap = [], None, False
         if not pieces or anchor is None:
@@ -552,7 +574,7 @@ class Vlp16Decoder:
         coverage = float(np.ptp(np.unwrap(seq_az, period=360.0)))
         partial = not (starts and ends_at_wrap)
         t = np.concatenate([p.t for p in pieces])
-        if (partial and coverage < self.min_partial_deg) or t.size == 0:
+        if (partial and coverage < self.min_partial_deg and not capped) or t.size == 0:
             self.stats.n_small_dropped += 1
             return
         n_zero, n_range = sum(p.n_zero for p in pieces), sum(p.n_range for p in pieces)
@@ -567,7 +589,11 @@ class Vlp16Decoder:
                   "rpm": coverage / span_t / 6.0 if span_t > 0 else float("nan"), "coverage_deg": coverage,
                   "n_dropped": n_zero, "n_out_of_range": n_range, "n_raw": len(t) + n_zero + n_range,
                   "n_invalid": n_zero + n_range, "partial": partial,
-                  "starts_at_wrap": starts, "ends_at_wrap": ends_at_wrap})
+                  "starts_at_wrap": starts, "ends_at_wrap": ends_at_wrap, "capped": capped})
+        if capped:
+            scan.meta["notes"] = [f"sweep closed after {self.max_sweep_s:g} s without an azimuth wrap "
+                                  f"({coverage:.1f} deg covered): motor stalled or turning below 200 rpm"]
+            self.stats.n_capped += 1
         self.stats.n_sweeps += 1
         self.stats.n_points += len(scan)
         self.stats.n_dropped_zero += n_zero

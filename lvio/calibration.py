@@ -135,6 +135,23 @@ class CameraModel:
                 f"principal point cy={self.cy} lies outside the image height {self.height}", f"{key}.cy"
             )
 
+    def scaled(self, factor: int) -> CameraModel:
+        """Intrinsics of the image reduced by ``factor`` (``Image.reduction``: 1, 2, 4, 8).
+
+        A reduced pixel u covers full pixels [s u, s u + s), so its centre is s (u + 0.5) - 0.5:
+        fx' = fx / s, fy' = fy / s, cx' = (cx + 0.5) / s - 0.5, cy' likewise; size ceil(W / s) x
+        ceil(H / s) (what libjpeg's scaled decoding gives). Distortion acts on normalised
+        coordinates, so its coefficients are unchanged.
+        """
+        s = int(factor)
+        if s != factor or s not in (1, 2, 4, 8):
+            raise CalibrationError(f"image reduction {factor!r} is not one of 1, 2, 4, 8", "camera.scaled")
+        if s == 1:
+            return self
+        return CameraModel(width=-(-self.width // s), height=-(-self.height // s), fx=self.fx / s, fy=self.fy / s,
+                           cx=(self.cx + 0.5) / s - 0.5, cy=(self.cy + 0.5) / s - 0.5,
+                           distortion_model=self.distortion_model, distortion=list(self.distortion), model=self.model)
+
     def project(self, p_cam: np.ndarray) -> np.ndarray:
         """Project (N, 3) camera-frame points (z forward) to (N, 2) distorted pixels."""
         import cv2

@@ -94,13 +94,19 @@ class LidarScan:
 
 @dataclass(frozen=True)
 class Image:
-    """One camera frame. ``array`` is HxW (mono) or HxWx3 (``encoding`` says the channel order)."""
+    """One camera frame. ``array`` is HxW (mono) or HxWx3 (``encoding`` says the channel order).
+
+    ``reduction``: the sensor image was decoded at 1/reduction of its size (1, 2, 4, 8): pixel
+    (u, v) here is (s (u + 0.5) - 0.5, s (v + 0.5) - 0.5) in the full image; use
+    ``CameraModel.scaled(reduction)`` for its intrinsics.
+    """
 
     stamp: float
     array: np.ndarray
     encoding: str
     topic: str = "camera"
     frame_id: str = ""
+    reduction: int = 1
 
     @property
     def size(self) -> tuple[int, int]:

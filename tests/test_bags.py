@@ -345,24 +345,24 @@ def test_compressed_bags_and_salvage(tmp_path, fmt, compression):
         path = w.path
     full = list(open_dataset(path))
     assert sum(len(m) for m in full if isinstance(m, ImuBatch)) == len(t_imu)
-    if fmt in ("bag", "mcap"):  # cut inside the data: the index is gone, complete records are recovered
-        if fmt == "bag":
-            cut = tmp_path / "cut.bag"
-            cut.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.6)])
-        else:
-            cut = tmp_path / "cut"
-            cut.mkdir()
-            (cut / "metadata.yaml").write_text((path / "metadata.yaml").read_text())
-            f = next(path.glob("*.mcap"))
-            (cut / f.name).write_bytes(f.read_bytes()[: int(f.stat().st_size * 0.6)])
-        ds = open_dataset(cut)
-        assert ds.stats.salvaged
-        got = list(ds)
-        n_imu = sum(len(m) for m in got if isinstance(m, ImuBatch))
-        assert 0 < n_imu < len(t_imu)
-        assert [m.stamp for m in got] == sorted(m.stamp for m in got)
-        imu = ImuBatch.concat([m for m in got if isinstance(m, ImuBatch)])
-        np.testing.assert_allclose(imu.t, t_imu[:n_imu], atol=1e-9)  # a prefix, nothing invented
+    # cut inside the data: the index / database is unreadable, complete records are recovered
+    if fmt == "bag":
+        cut = tmp_path / "cut.bag"
+        cut.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.6)])
+    else:
+        cut = tmp_path / "cut"
+        cut.mkdir()
+        (cut / "metadata.yaml").write_text((path / "metadata.yaml").read_text())
+        f = next(path.glob(f"*.{fmt}"))
+        (cut / f.name).write_bytes(f.read_bytes()[: int(f.stat().st_size * 0.6)])
+    ds = open_dataset(cut)
+    assert ds.stats.salvaged
+    got = list(ds)
+    n_imu = sum(len(m) for m in got if isinstance(m, ImuBatch))
+    assert 0 < n_imu < len(t_imu)
+    assert [m.stamp for m in got] == sorted(m.stamp for m in got)
+    imu = ImuBatch.concat([m for m in got if isinstance(m, ImuBatch)])
+    np.testing.assert_allclose(imu.t, t_imu[:n_imu], atol=1e-9)  # a prefix, nothing invented
 
 
 @pytest.mark.parametrize("threads", [0, 2])

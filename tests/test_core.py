@@ -109,3 +109,24 @@ def test_cli_error_is_one_line_without_traceback():
     assert "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     assert "unknown benchmark" in r.stderr
+
+
+@pytest.mark.parametrize("s", [2, 4, 8])
+def test_camera_scaled_intrinsics(s):
+    from lvio.calibration import CameraModel
+
+    cam = CameraModel(width=1280, height=720, fx=700.0, fy=690.0, cx=641.3, cy=358.9, distortion_model="radtan",
+                      distortion=[-0.28, 0.07, 2e-4, -1e-4])
+    red = cam.scaled(s)
+    assert (red.width, red.height) == (1280 // s, 720 // s)
+    assert (red.fx, red.fy) == (700.0 / s, 690.0 / s)
+    assert (red.cx, red.cy) == ((641.3 + 0.5) / s - 0.5, (358.9 + 0.5) / s - 0.5)
+    assert red.distortion == cam.distortion and red.distortion_model == "radtan"
+    red.validate()
+    rng = np.random.default_rng(0)
+    p = np.c_[rng.uniform(-2, 2, (50, 2)), rng.uniform(2, 10, 50)]
+    # a reduced pixel u covers full pixels [s u, s u + s): its centre is s (u + 0.5) - 0.5
+    np.testing.assert_allclose(s * (red.project(p) + 0.5) - 0.5, cam.project(p), atol=1e-9)
+    assert cam.scaled(1) is cam and CameraModel(width=753, height=481, cx=300.0, cy=200.0).scaled(2).width == 377
+    with pytest.raises(CalibrationError, match="reduction 3"):
+        cam.scaled(3)

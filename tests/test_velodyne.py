@@ -430,3 +430,62 @@ def test_real_rust_long_range(shared):
         r = np.linalg.norm(s.xyz, axis=1)
         assert r.min() >= 0.3 and r.max() <= 130.0
         assert 60.0 < np.percentile(r, 99.9) < 85.0  # open scene: ranges to ~83 m
+
+
+def stalled_stream(n_spin: int, n_stall: int, n_after: int, az0: int = 0, stamp0: float = 100.0):
+    """Spin for n_spin packets, stall (constant azimuth) for n_stall, spin again for n_after."""
+    spin = spinning_stream(n_spin + n_stall + n_after, az0=az0, stamp0=stamp0)
+    stop_az = (az0 + STEP * (12 * n_spin - 1)) % 36000
+    out = spin[:n_spin]
+    for p in range(n_spin, n_spin + n_stall):
+        ts = int(round(p * PACKET_US))
+        out.append((make_packet(np.full(12, stop_az), 5000, ts_us=ts), spin[p][1]))
+    for p in range(n_spin + n_stall, n_spin + n_stall + n_after):  # turns on from where it stopped
+        az = (stop_az + STEP * (12 * (p - n_spin - n_stall) + 1 + np.arange(12))) % 36000
+        out.append((make_packet(az, 5000, ts_us=int(round(p * PACKET_US))), spin[p][1]))
+    return out
+
+
+def test_stalled_motor_sweeps_are_capped(tmp_path):
+    # 1.5 turns, then the azimuth stands still for 1.0 s (754 packets), then 1.5 turns again
+    stream = [(d, round(t, 6)) for d, t in stalled_stream(113, 754, 113, az0=0)]  # pcap stamps are in us
+    scans, dec = decode_all(stream)
+    capped = [s for s in scans if s.meta["capped"]]
+    stall_s = 100.0 + (113 + 754) * PACKET_US * 1e-6 - scans[1].stamp  # from the last wrap to the restart
+    assert len(capped) == int(stall_s // 0.3) == dec.stats.n_capped == 3
+    for s in capped:
+        assert s.meta["partial"] and not s.meta["ends_at_wrap"] and 0.2999 < s.duration < 0.3 + 16 * 2.304e-6
+        assert s.meta["notes"] and "without an azimuth wrap" in s.meta["notes"][0]
+    assert capped[1].meta["coverage_deg"] == 0.0  # still motor: one azimuth, emitted anyway
+    assert all(b.stamp - a.stamp == pytest.approx(0.3, abs=1e-4) for a, b in zip(capped[:-1], capped[1:], strict=True))
+    # nothing is lost: every return (5000 x 2 mm = 10 m, all valid) is in a sweep, except the 24
+    # sequences after the last wrap (a 4.8 deg partial, dropped as usual)
+    assert sum(len(s) for s in scans) == (len(stream) - 1) * 12 * 32 and dec.stats.n_small_dropped == 1
+    one_by_one = Vlp16Decoder()
+    batched = one_by_one.add_packets([d for d, _ in stream], [t for _, t in stream]) + one_by_one.flush()
+    assert [s.stamp for s in batched] == [s.stamp for s in scans]
+    # the pcap index cuts the same sweeps, and a seek into the stall gives the same sweeps as a full read
+    ds = PcapDataset(write_pcap(tmp_path / "stall.pcap", stream))
+    full = list(ds)
+    assert [s.stamp for s in full] == pytest.approx([s.stamp for s in scans], abs=1e-9)
+    assert ds.topics()["lidar"].notes["capped_sweeps"] == 3 == int(ds.sweeps.capped.sum())
+    assert len(ds.warnings) == 1 and "3 sweep(s) closed after 0.3 s" in ds.warnings[0]
+    k = next(i for i, s in enumerate(full) if s.meta["capped"]) + 2  # the 3rd capped sweep
+    got = list(ds.read(full[k].stamp - 1e-6, full[k].stamp + 1e-3))
+    assert len(got) == 1 and got[0].stamp == full[k].stamp and got[0].meta == full[k].meta
+    np.testing.assert_array_equal(got[0].xyz, full[k].xyz)
+    # a normally spinning sensor is never capped, also at the slowest rate (300 rpm: 0.2 s a turn)
+    slow = Vlp16Decoder()
+    assert 0.2 < 0.3 == slow.max_sweep_s
+    with pytest.raises(DataError, match="max_sweep_s"):
+        Vlp16Decoder(max_sweep_s=0.0)
+
+
+def test_info_reports_capped_sweeps(tmp_path):
+    import subprocess
+    import sys
+
+    path = write_pcap(tmp_path / "stall.pcap", stalled_stream(113, 754, 113))
+    r = subprocess.run([sys.executable, "-m", "lvio", "info", str(path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "Traceback" not in r.stderr
+    assert "3 sweep(s) closed after 0.3 s without an azimuth wrap" in r.stdout

@@ -6,9 +6,17 @@ Synthesised (seeded numpy) into ``ctx.workdir``: a 10 Hz VLP-16-sized PointCloud
 quality 90), 12 s (4 s with ``--quick``). Reading = full iteration through
 :func:`lvio.datasets.open.open_dataset` with every image decoded. Real-time factor = log
 seconds / wall seconds (higher is better); ``*_per_cpu`` = log seconds per process CPU second
-(all threads), which the machine's load disturbs less. Variants: default (images as stored, 2 decode
-threads), grayscale decoding, decoding inline (no threads), the same log as mcap, and LiDAR +
-IMU only (what the loader costs without JPEG decoding).
+(all threads), which the machine's load disturbs less. Variants: ``read_rtf`` (images as stored:
+colour, 2 decode threads), ``read_rtf_gray`` (grayscale, full size), ``read_rtf_gray_half``
+(grayscale at 640x360, scaled inside the JPEG decoder: ``image_mode="gray", image_reduce=2``),
+``read_rtf_inline_decode`` (colour, no decode threads), ``read_rtf_mcap`` (colour, the same log as
+mcap) and ``read_rtf_lidar_imu_only`` (what the loader costs without JPEG decoding).
+
+**The estimator's variant is ``read_rtf_gray_half``**: the visual front end tracks on grayscale
+images at half resolution, so this is the read path ``lvio run`` needs; the >= 20x target on 2
+cores applies to it. JPEG decoding is bound by the entropy (Huffman) decoding, which the DCT
+scaling cannot skip: one frame of this log costs 2.7 ms CPU gray at 1/2, 3.3 ms gray at full size,
+5.2 ms colour (cv2 4.x / libjpeg-turbo 3.1, one thread, measured here).
 """
 
 from __future__ import annotations
@@ -24,6 +32,8 @@ from lvio.datasets.open import open_dataset
 from lvio.tools.bench import BenchContext, Measure
 
 from lvio.records import Image, ImuBatch, LidarScan
+
+ESTIMATOR_VARIANT = "read_rtf_gray_half"  # grayscale, half resolution: what the visual front end tracks on
 
 
 def roadway_scan(stamp: float, rng: np.random.Generator, n_az: int = 1800) -> LidarScan:
@@ -107,6 +117,7 @@ def run(ctx: BenchContext) -> list[Measure]:
     variants = {
         "read_rtf": (bag, {}),
         "read_rtf_gray": (bag, {"image_mode": "gray"}),
+        "read_rtf_gray_half": (bag, {"image_mode": "gray", "image_reduce": 2}),  # what the estimator reads
         "read_rtf_inline_decode": (bag, {"decode_threads": 0}),
         "read_rtf_mcap": (mcap, {}),
         "read_rtf_lidar_imu_only": (bag, {"kinds": ["lidar", "imu"]}),  # the loader without JPEG decoding
@@ -123,7 +134,8 @@ def run(ctx: BenchContext) -> list[Measure]:
                                   "load_avg_1min": round(os.getloadavg()[0], 2),
                                   "bag_mb": round(sum(f.stat().st_size for f in Path(path).rglob("*"))
                                                   / 1e6 if Path(path).is_dir() else Path(path).stat().st_size / 1e6, 1),
-                                  "target": ">= 20x on 2 cores"}))
+                                  "target": ">= 20x on 2 cores" if name == ESTIMATOR_VARIANT else "comparison only",
+                                  "estimator_variant": name == ESTIMATOR_VARIANT}))
         out.append(Measure(name + "_per_cpu", per_cpu, "log s / CPU s", higher_is_better=True,
                            extra={"meaning": "real-time factor per fully used core (all threads' CPU time)"}))
     out.append(Measure("write_rtf", [seconds / write_s], "x realtime", higher_is_better=True,

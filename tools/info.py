@@ -6,6 +6,8 @@ from the start of each stream: LiDAR time field + unit, ring source, points per 
 size and encoding; IMU rate and whether the mean specific force over the first second looks
 like +9.8 m/s^2 on some axis. ``--check`` decodes every message and counts failures.
 Damaged logs: the readable part is reported, the damage is named on stderr, exit code 1.
+Warnings that are not damage (header stamps of 0 replaced by receive times, LiDAR sweeps capped
+because the azimuth never wrapped, sensor clocks far apart) are listed with ``!`` (exit code 0).
 """
 
 from __future__ import annotations
@@ -172,12 +174,19 @@ def build_report(ds, kind: str, check: bool = False) -> InfoReport:
     cal = ds.calibration
     if cal is not None:
         rep.calibration = cal.to_dict()
+    rep.problems += list(getattr(ds, "warnings", []))  # loaders without BagStats (e.g. pcap)
     if stats is not None:
         if stats.salvaged:
             rep.problems.append(f"damaged file: {stats.salvage_note}")
         if stats.n_corrupt:
             rep.problems.append(f"{stats.n_corrupt} read/decode failure(s); first: {stats.errors[0]}")
         rep.problems += list(getattr(stats, "warnings", []))
+        zero = stats.zero_stamp_note() if hasattr(stats, "zero_stamp_note") else ""
+        if zero:
+            rep.problems.append(zero)
+        if getattr(stats, "n_capped_sweeps", 0):
+            rep.problems.append(f"lidar: {stats.n_capped_sweeps} sweep(s) read were closed at the maximum sweep "
+                                f"duration without an azimuth wrap (motor stalled?)")
         if stats.n_late_dropped:
             rep.problems.append(f"{stats.n_late_dropped} measurement(s) arrived later than the reorder window")
     return rep
