@@ -116,3 +116,24 @@ def test_config_overrides_are_typed():
     assert cfg.association == "knn" and cfg.plane_voxel == 0.3
     with pytest.raises(ConfigError, match="association"):
         load_config(LidarConfig, None, ["association=fast"])
+
+
+def test_pure_translation_information_is_projected_out():
+    # normals in y and z plus a weak set tilted into x with a lever arm: the degenerate eigenvector
+    # mixes rotation into the x translation; the pure x axis must still carry no information
+    rng = np.random.default_rng(4)
+    n = np.zeros((600, 3))
+    n[:300, 1], n[300:595, 2] = 1.0, 1.0
+    n[595:] = [1.0, 0.0, 0.0]                                  # a few x-facing points, all on one rib:
+    p = rng.uniform(-5, 5, (600, 3))
+    p[595:, 1] = 5.0                                           # they constrain x - 5 yaw, not x alone
+    J = np.hstack([np.cross(p, n), n])
+    d = analyse(J.T @ J, 600.0, 5.0, 0.01)
+    assert d.n_degenerate == 1
+    t = d.directions()[0][3:]
+    e = np.r_[0, 0, 0, t / np.linalg.norm(t)]                  # the degenerate direction's translation axis
+    full = d.information(600.0, 0.05, 500.0)
+    pure = d.information(600.0, 0.05, 500.0, pure_translation=0.7)
+    assert e @ full @ e > 1.0                                  # eq. (5) alone leaves some along that axis
+    assert abs(e @ pure @ e) < 1e-9 * np.trace(full)
+    assert np.linalg.eigvalsh(pure).min() > -1e-6 * np.trace(full)

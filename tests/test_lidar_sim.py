@@ -60,7 +60,9 @@ def test_degeneracy_flags_smooth_stretch_not_arches(roadway):
         assert np.max(np.abs(d[:, 3])) > 0.95                     # body x: along the roadway
         v = d[np.argmax(np.abs(d[:, 3]))]
         info = r.proposal.information
-        assert v @ info @ v < 1e-6 * np.trace(info)
+        e = np.r_[0, 0, 0, v[3:] / np.linalg.norm(v[3:])]         # its pure translation axis: no information
+        assert e @ info @ e < 1e-6 * np.trace(info)
+        assert v @ info @ v < 1e-4 * np.trace(info)
         T_true = roadway.pose_at(np.array([h.t_end]))[0]
         err = invert_T(T_true) @ r.proposal.T_world_imu
         assert np.linalg.norm(err[:3, 3]) < 0.03                 # held at the (true) prediction

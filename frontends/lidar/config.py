@@ -36,6 +36,8 @@ class LidarConfig:
     curvature_half_window: int = 5         # neighbours each side for the range curvature
     occlusion_depth_jump: float = 0.3      # m, depth jump marking the far side as occluded
     occlusion_max_column_gap: int = 10     # columns, neighbours closer than this are tested for occlusion
+    silhouette_edges: bool = False         # edges on the near side of a depth jump: view-dependent, off
+                                           # (features.py; sim roadway ATE 0.418 -> 0.248 m with the next)
     parallel_beam_ratio: float = 0.02      # |r(i+-1) - r(i)| > ratio * r(i) on both sides -> rejected
     sectors: int = 6                       # sectors per ring
     edge_threshold: float = 1.0            # m^2, curvature above -> edge candidate
@@ -88,6 +90,9 @@ class LidarConfig:
                                            # the median point range) below -> degenerate direction
                                            # (sim roadway: smooth stretch 0.004-0.005, arches/straps/
                                            # curves/dark >= 0.023)
+    degeneracy_pure_translation: float = 0.7  # > 0: also zero the pure translation axis of a degenerate
+                                           # direction whose translation part is >= this (degeneracy.py;
+                                           # sim smooth stretch along-track -0.78 -> -0.50 m)
     point_sigma: float = 0.05              # m, residual noise used for the information matrix
     info_max_points: float = 500.0         # cap on the effective point count in the information
                                            # (points are not independent; avoids fake certainty)

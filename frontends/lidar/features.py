@@ -9,6 +9,12 @@ marks edges (c > 1.0, the strongest <= 20 per sector of 6 per ring, non-maximum 
 +-5 neighbours, no ground points) and planes (c < 0.1). Points next to an occlusion (depth jump
 > 0.3 m between neighbours < 10 columns apart: the far side's 5-6 points) and on beams nearly
 parallel to the surface (|r_{i+-1} - r_i| > 0.02 r_i on both sides) are never features.
+``silhouette_edges=False`` also keeps the *near* side of such a jump from being an edge: a silhouette
+(the outline of a conveyor leg, a strap, a cable seen against the rib) is not a fixed line on the
+object; which corner or tangent the beam grazes depends on where the sensor is, so a map built from
+keyframes behind the robot and the scan after passing the object disagree along the roadway
+(sim roadway, map from true poses, straps section: silhouettes made up 93 % of the edges; the LIO's
+along-track error there went from -0.51 % to +0.07 %, curve -0.40 % -> -0.18 %).
 
 Ring-free sensors: local k-NN PCA (Demantke et al. 2011) with eigenvalues l1 >= l2 >= l3:
 surface variation l3/(l1+l2+l3) high (creases, corners; optionally linearity (l1-l2)/l1 high) -> edge;
@@ -77,6 +83,7 @@ def ring_features(img: RangeImage, kept: np.ndarray, ground: np.ndarray, cfg) ->
     far_here = near & (r - r_next > jump)                             # this side is far: mark k-5..k
     far_next = near & (r_next - r > jump)                             # next side is far: mark k+1..k+6
     occluded = _window_any(far_here, 0, w) | _window_any(far_next, -(w + 1), -1)
+    silhouette = _window_any(far_next, 0, w) | _window_any(far_here, -(w + 1), -1)   # the near side
     ratio = cfg.parallel_beam_ratio
     parallel = inner & (np.abs(r_prev - r) > ratio * r) & (np.abs(r_next - r) > ratio * r)
     usable = inner & ~occluded & ~parallel
@@ -85,6 +92,8 @@ def ring_features(img: RangeImage, kept: np.ndarray, ground: np.ndarray, cfg) ->
     score = np.where(usable, curv, -np.inf)
     local_max = score >= maximum_filter1d(score, size=2 * w + 1, axis=1, mode="constant", cval=-np.inf)
     cand = usable & local_max & (curv > cfg.edge_threshold) & ~gnd
+    if not cfg.silhouette_edges:
+        cand &= ~silhouette
     span = np.maximum(cnt - 2 * w, 1)[:, None]
     sector = np.clip(((pos - w) * cfg.sectors) // span, 0, cfg.sectors - 1)
     rr, cc = np.nonzero(cand)
