@@ -137,6 +137,55 @@ def test_lidar_points_on_mesh_and_sweep_timing(clean):
     late, early = scan.t_offset > 0.08, scan.t_offset < 0.01
     assert np.percentile(d0[late], 99) > 0.05
     assert np.percentile(d0[early], 99) < 0.3 * np.percentile(d0[late], 99)
+    # Wire mesh under the roof: a mix of mesh and rock returns; the panel hits that pass through are
+    # the configured fraction (all of them lie on the scene mesh: the check above).
+    n_mesh, n_pass = scan.meta["n_mesh"], scan.meta["n_mesh_pass"]
+    assert n_mesh > 200 and n_pass / (n_pass + n_mesh) == pytest.approx(ds.config.lidar.mesh_pass, abs=0.03)
+
+
+def test_wire_mesh_is_thin_geometry_off_the_rock():
+    """Panels hang mesh_gap off the roof: rays that pass them end on the rock behind, not on a panel."""
+    from lvio.datasets.sim import materials as mt
+
+    ds = make_sim("tiny", camera=False, overrides=["lidar.noiseless=true", "lidar.mesh_pass=1.0"])
+    scan = ds.lidar.scan(60)
+    assert scan.meta["n_mesh"] == 0 and scan.meta["n_mesh_pass"] > 1000
+    T_wl = ds.pose_at(scan.stamp + scan.t_offset.astype(float)) @ ds.calibration.T_imu_lidar
+    pw = np.einsum("nij,nj->ni", T_wl[:, :3, :3], scan.xyz.astype(float)) + T_wl[:, :3, 3]
+    assert ds.scene.distance(pw).max() < 1e-3
+    panels = ds.scene.material == mt.MAT["wire_mesh"]
+    assert panels.sum() > 1000
+    # Vertical rays up the roadway meet a panel (or steel: sets, bolts) mesh_gap below the rock.
+    c, _, lat, up = ds.scene.centreline.at(np.arange(9.0, 17.0, 0.13))
+    o = c + 0.3 * lat + 1.0 * up
+    t, prim, _ = ds.scene.cast(o, up)
+    on_panel = ds.scene.material[prim] == mt.MAT["wire_mesh"]
+    assert on_panel.mean() > 0.7
+    from lvio._open3d import o3d
+
+    rc = o3d.t.geometry.RaycastingScene()  # the scene without the panels
+    rc.add_triangles(o3d.core.Tensor(ds.scene.vertices), o3d.core.Tensor(ds.scene.triangles[~panels].astype(np.uint32)))
+    rock = rc.cast_rays(o3d.core.Tensor(np.hstack([o, up]).astype(np.float32)))["t_hit"].numpy()
+    np.testing.assert_allclose((rock - t)[on_panel], ds.config.roadway.mesh_gap, atol=2e-3)
+
+
+def test_corridor_corner_yaw_rate_and_imu_consistency():
+    """The corridor's 1.6 m-radius corner turns at ~0.5 rad/s and the noiseless IMU still reproduces
+    the truth through gtsam preintegration there (< 1 mm, < 0.01 deg over 1 s windows)."""
+    ds = make_sim("corridor", camera=False, overrides=["imu.noiseless=true"])
+    yaw = np.abs(ds.imu.gyro[:, 2])
+    assert 0.45 <= yaw.max() <= 0.6, yaw.max()
+    params = gtsam.PreintegrationParams.MakeSharedU(9.81)
+    params.setGyroscopeCovariance(1e-8 * np.eye(3))
+    params.setAccelerometerCovariance(1e-6 * np.eye(3))
+    params.setIntegrationCovariance(1e-8 * np.eye(3))
+    worst_p = worst_r = 0.0
+    i_peak = int(np.argmax(yaw))
+    for i0 in range(i_peak - 400, i_peak + 201, 30):  # windows through the whole corner
+        _, state = _preintegrate(ds, i0, 200, params)
+        dp, dth = _pose_error(ds, state, i0 + 200)
+        worst_p, worst_r = max(worst_p, np.linalg.norm(dp)), max(worst_r, np.degrees(np.linalg.norm(dth)))
+    assert worst_p < 1e-3 and worst_r < 1e-2, (worst_p, worst_r)
 
 
 def test_noisy_lidar_dropouts_noise_intensity(noisy):

@@ -66,6 +66,72 @@ def test_smooth_stretch_is_degenerate_along_the_axis(roadway):
     assert min(arches) >= 100 * info_smooth, (arches, info_smooth)
     # It is the smallest direction there (the other directions stay well constrained).
     assert eig_smooth[0] <= info_smooth * 1.01 and eig_smooth[1] > 50 * eig_smooth[0]
+    assert roadway.scan(int(round(t_smooth * 10))).meta["n_mesh"] == 0  # no wire mesh on the shotcrete
+
+
+def _time_at(ds, s_target):
+    t = np.arange(0.0, ds.duration, 0.05)
+    return float(t[int(np.argmin(np.abs(ds.trajectory.speed.s(t) - s_target)))])
+
+
+def test_junction_is_a_real_opening(roadway):
+    """The branch's mouth is an opening in the main rib: the robot drives past it among arch sets,
+    noiseless returns lie on the mesh and some come from deep inside the branch, no ray escapes."""
+    from lvio.datasets.sim.lidar import LidarSim
+    from lvio.datasets.sim.writer import WriteReport, build_manifest
+
+    sc = roadway.scene
+    (g,) = [g for g in sc.segments if g.kind == "junction"]
+    (br,) = sc.branches
+    assert g.name == "junction" and 15.0 <= br.length <= 25.0 and g.s1 - g.s0 > roadway.config.roadway.width
+    assert any(a.s0 <= g.s0 and g.s1 <= a.s1 for a in sc.segments_of("arch_sets"))
+    assert all(g.s1 < o.s0 or g.s0 > o.s1 for o in sc.segments_of("smooth") + sc.segments_of("dark"))
+    s_path = roadway.trajectory.speed.s(roadway.imu.t)
+    assert s_path.min() < g.s0 - 5 and s_path.max() > g.s1 + 5
+    half = roadway.config.roadway.width / 2
+    alpha = np.radians(roadway.config.roadway.junction.angle_deg)
+    u_deep = half * (1 + abs(np.cos(alpha))) / np.sin(alpha) + 1.0  # beyond both corners of the mouth
+    lid = LidarSim(sc, roadway.trajectory, roadway.calibration.T_imu_lidar, roadway.config.lidar, 0, noiseless=True)
+    deep = 0
+    for s_at in (g.s0 - 2.0, 0.5 * (g.s0 + g.s1), g.s1):
+        k = int(round(_time_at(roadway, s_at) * 10))
+        o, d = lid.world_rays(k * lid.period)
+        assert (sc.cast(o, d)[1] >= 0).all()  # every ray of the sweep meets the mesh
+        scan = lid.scan(k)
+        T = roadway.pose_at(scan.stamp + scan.t_offset.astype(float)) @ roadway.calibration.T_imu_lidar
+        pw = np.einsum("nij,nj->ni", T[:, :3, :3], scan.xyz.astype(float)) + T[:, :3, 3]
+        assert sc.distance(pw).max() < 1e-3
+        deep += int((((pw - br.origin) @ br.direction) > u_deep).sum())
+    assert deep > 500, deep
+    # Dense ray fans from inside the mouth, low over the floors and up under the roofs: nothing escapes.
+    rng = np.random.default_rng(0)
+    for u, v, z in ((0.5, 0.0, 0.3), (2.5, 1.6, 0.05), (2.5, -1.6, 0.05), (3.0, 0.0, 3.0), (6.0, 1.0, 1.0),
+                    (br.length - 1.0, 0.0, 1.5)):
+        p = br.origin + u * br.direction + v * br.lateral + np.array([0.0, 0.0, z])
+        d = rng.normal(size=(50_000, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        assert (sc.cast(np.tile(p, (len(d), 1)), d)[1] >= 0).all(), (u, v, z)
+    man = build_manifest(roadway, WriteReport("x"))
+    assert {"name": "junction", "kind": "junction", "s0": g.s0, "s1": g.s1} in man["segments"]
+    assert man["branches"][0]["length_m"] == br.length
+    assert "junction" in sample_times(roadway)  # preview.png shows a view of it
+
+
+def test_junction_can_be_switched_off(roadway):
+    from lvio.datasets.sim.roadway import build_scene
+
+    cfg = sim_config("roadway", camera=False, overrides=["roadway.junction.enabled=false"]).roadway
+    off = build_scene(cfg, 0)
+    assert not off.branches and not off.segments_of("junction")
+    # The main lining (the first vertices) is the same away from the junction.
+    from lvio.datasets.sim.roadway import section_profile
+
+    n = (int(np.floor(off.centreline.length / cfg.ds + 1e-9)) + 1) * len(section_profile(cfg)[0])
+    va, vb = roadway.scene.vertices[:n], off.vertices[:n]
+    far = np.linalg.norm(vb[:, :2] - roadway.scene.branches[0].origin[:2], axis=1) > 8.0
+    assert far.mean() > 0.9
+    np.testing.assert_array_equal(va[far], vb[far])
+    assert not np.array_equal(va[~far], vb[~far])  # the mouth: level floor
 
 
 def test_dust_gives_spurious_short_returns(roadway):
@@ -203,4 +269,4 @@ def test_adaptive_gbuffer_matches_a_ray_per_pixel():
         np.testing.assert_allclose(th[hit], t_all[hit], rtol=1e-4)
         np.testing.assert_allclose(nrm[hit], n_all[hit], atol=1e-5)
         assert (np.abs(th - t_all) > 0.05 * t_all).mean() < 1e-3  # depth wrong only on sub-sample slivers
-        assert rays < 0.7 * len(prim)
+        assert rays < 0.5 * len(prim)

@@ -8,6 +8,11 @@ CPU-time real-time factor (simulated seconds per CPU second of this process, all
 on a shared machine wall time depends on the other load, CPU time much less so.
 Scene building (mesh + BVH, once per run) is reported separately in ``extra``.
 Issue 3 targets: >= 1x real time at the test resolution, >= 0.3x at 1280x720.
+Measured here (shared 2-core machine; the slice 20-26 s approaches the junction): 1280x720@30
+CPU-time factor 0.38-0.40x at load ~4.5-5.5, 0.33x at load ~7.8 (CPU time too slows down when the
+other load shares the cores); one frame 80-98 ms CPU; 320x180@10 1.9-2.3x; LiDAR + IMU 4.3-4.9x.
+Same process, alternating 1 s chunks at load ~7: the session-1 code (no junction, no wire mesh)
+0.259x, this code 0.344x (1.33x faster).
 """
 
 from __future__ import annotations

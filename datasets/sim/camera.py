@@ -2,11 +2,16 @@
 
 Per frame (global shutter, one pose) the G-buffer (hit distance, triangle id, normal) is built at
 the render resolution by adaptive ray casting (:func:`refine_plan`): one ray per pixel of every
-second row and column (through the radtan-distorted pinhole: ``cv2.undistortPoints`` gives each
-pixel's normalised ray); a pixel between two such samples that hit the *same* triangle lies on
-that triangle (the image of a triangle is convex), so its hit is the exact ray/plane intersection
-t = t_s (n . d_s) / (n . d); every other pixel (triangle edges, depth edges, misses) gets its own
-ray. Only occluders thinner than the sample spacing (2 render pixels) can be missed there.
+4th row and column (``camera.gbuffer_levels`` = 2; through the radtan-distorted pinhole:
+``cv2.undistortPoints`` gives each pixel's normalised ray), then, halving the spacing each level,
+a pixel midway between two known pixels that hit the *same* triangle lies on that triangle (the
+image of a triangle is convex), so its hit is the exact ray/plane intersection
+t = t_s (n . d_s) / (n . d): cell centres from either diagonal, then edge midpoints from their
+vertical or horizontal neighbours; a pixel with no such pair (triangle edges, depth edges, misses)
+gets its own ray before the next stage. Only occluders thinner than the coarse spacing (4 render
+pixels) can be missed. Measured on the roadway at 640x360 (against one ray per pixel): 0.37-0.41
+rays per pixel, wrong triangle id on 0.035-0.06 % of the pixels (levels=1: 0.47-0.50 rays,
+0.01-0.03 %; the plain 2x2 scheme before: 0.54 rays).
 Radiance (Lambertian, no shadows, no inter-reflection):
 
     L = albedo / pi * (E_head + E_lamps + E_ambient) + emission
@@ -23,9 +28,16 @@ exposure in [exposure_min, exposure_max] then analog gain up to gain_max; electr
 S = L * vignetting * sensitivity * exposure (clipped at the full well), shot noise (Gaussian
 approximation of Poisson, var = S) + read noise, times gain, sRGB transfer curve, 8-bit,
 optional JPEG round trip. Shading runs at ``render_scale`` of the image size (default: full up to
-640x360, half above) and the electron image is upsampled (bilinear) before the noise; noise is per
-full-resolution pixel (``cv2.randn``, seeded per frame via ``cv2.setRNGSeed``: this resets
-OpenCV's global RNG). Lens glare: over-bright pixels (lamps) spread a two-scale Gaussian halo.
+640x360, half above) in planar (3, N) layout. Colour sensors have an RGGB Bayer mosaic: each
+photosite samples its colour's plane (bilinear, ``cv2.warpAffine`` at the photosite centres), gets
+its own noise (``cv2.randn``, seeded per frame via ``cv2.setRNGSeed``: this resets OpenCV's global
+RNG), the sRGB curve and 8 bits (one 16-bit table lookup), then bilinear demosaicing
+(``cv2.cvtColor``; on the 8-bit mosaic: demosaicing after the tone curve is our simplification of an
+ISP). Mono sensors: one noisy sample per pixel. Lens glare: over-bright pixels (lamps) spread a
+two-scale Gaussian halo.
+Cost (roadway, 1280x720 shaded at 640x360, shared 2-core machine, CPU time, old and new code
+A/B in one process at load ~5): ~73 ms a frame (was ~104 ms with per-pixel noise on 3 channels and
+the one-level G-buffer), of which ~42 ms are the G-buffer (~88k rays and the fills).
 Not modelled: shadows, inter-reflections, rolling shutter, motion blur.
 """
 
@@ -86,41 +98,83 @@ _LUT16 = _LUT[np.clip(np.arange(2**16) - _LUT_OFF, 0, _LUT_N - 1)]
 
 @dataclass
 class RefinePlan:
-    """The order in which render pixels are ray cast or filled (adaptive G-buffer, step 2).
+    """The order in which render pixels are ray cast or filled (adaptive G-buffer).
 
     Plan position i holds render pixel ``order[i]`` (flat index into the (h, w) grid): first the
-    ``n_coarse`` samples (even row and column, always cast), then ``n_fill`` pixels lying midway
-    between the samples ``pairs[0]``/``pairs[1]`` (odd/odd pixels: also the other diagonal
-    ``pairs[2]``/``pairs[3]``; plan positions), then the grid border (always cast).
-    ``inverse`` maps a render pixel to its plan position.
+    ``n_coarse`` samples (rows and columns that are multiples of 2**levels, always cast), then the
+    ``stages``, coarse to fine: each is ``(start, n, pairs)``, n pixels at plan positions start..
+    with two candidate pairs of already known pixels (plan positions ``pairs[0]``/``pairs[1]`` and
+    ``pairs[2]``/``pairs[3]``, the pixel midway between each pair): for each spacing step, first the
+    cell centres from the two diagonals, then the edge midpoints from their vertical and horizontal
+    neighbours. Pairs that leave the image point at the two sentinel slots ``len(order)`` and
+    ``len(order) + 1`` (never equal). ``inverse`` maps a render pixel to its plan position.
     """
 
     order: np.ndarray
     inverse: np.ndarray
     n_coarse: int
-    n_fill: int
-    pairs: np.ndarray  # (4, n_fill)
+    stages: list[tuple[int, int, np.ndarray]]
 
 
-def refine_plan(h: int, w: int) -> RefinePlan:
+def refine_plan(h: int, w: int, levels: int = 2) -> RefinePlan:
     r, c = np.mgrid[0:h, 0:w]
     r, c = r.ravel(), c.ravel()
-    er, ec = r % 2 == 0, c % 2 == 0
-    coarse = er & ec
-    fill = ~coarse & ((r + 1 < h) | er) & ((c + 1 < w) | ec)
-    order = np.concatenate([np.flatnonzero(coarse), np.flatnonzero(fill), np.flatnonzero(~coarse & ~fill)])
-    inverse = np.empty_like(order)
-    inverse[order] = np.arange(len(order))
-    rf, cf = r[fill], c[fill]
-    dr, dc = rf % 2, cf % 2  # offsets to the pair (0 or 1)
-    a1, b1 = (rf - dr) * w + (cf - dc), (rf + dr) * w + (cf + dc)
-    a2, b2 = (rf - dr) * w + (cf + dc), (rf + dr) * w + (cf - dc)  # the other diagonal (same pair if not odd/odd)
-    return RefinePlan(order, inverse, int(coarse.sum()), int(fill.sum()), inverse[np.stack([a1, b1, a2, b2])])
+    top = 2**levels
+    groups = [np.flatnonzero((r % top == 0) & (c % top == 0))]
+    offsets = []
+    for lev in range(levels, 0, -1):
+        step, m = 2 ** (lev - 1), 2**lev
+        rs, cs = r % m == step, c % m == step  # odd multiples of step
+        r0, c0 = r % m == 0, c % m == 0
+        groups.append(np.flatnonzero(rs & cs))
+        offsets.append(((-step, -step, step, step), (-step, step, step, -step)))
+        groups.append(np.flatnonzero((rs & c0) | (r0 & cs)))
+        offsets.append(((-step, 0, step, 0), (0, -step, 0, step)))
+    order = np.concatenate(groups)
+    n = len(order)
+    inverse = np.empty(n + 2, np.int64)
+    inverse[order] = np.arange(n)
+    stages, start = [], len(groups[0])
+    for g, offs in zip(groups[1:], offsets, strict=True):
+        rg, cg = r[g], c[g]
+        pairs = []
+        for dr1, dc1, dr2, dc2 in offs:
+            for k, (dr, dc) in enumerate(((dr1, dc1), (dr2, dc2))):
+                rr, cc = rg + dr, cg + dc
+                ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+                pairs.append(np.where(ok, inverse[np.where(ok, rr * w + cc, 0)], n + k))
+        stages.append((start, len(g), np.stack(pairs)))
+        start += len(g)
+    return RefinePlan(order, inverse[:n], len(groups[0]), stages)
 
 
 def _rowdot(n: np.ndarray, d: np.ndarray) -> np.ndarray:
     """n_i . d_i for normals (M, 3) and directions (3, M)."""
     return n[:, 0] * d[0] + n[:, 1] * d[1] + n[:, 2] * d[2]
+
+
+@dataclass
+class BayerSite:
+    """One of the four photosite classes of the RGGB mosaic: rows r0::2, columns c0::2 of colour ``plane``
+    (output channel order), stored at ``offset`` in the flat photosite buffer; ``M`` maps its (column,
+    row) to render-pixel coordinates (bilinear resampling, pixel centres aligned as in cv2.resize)."""
+
+    r0: int
+    c0: int
+    plane: int
+    offset: int
+    shape: tuple[int, int]
+    M: np.ndarray
+
+
+def bayer_sites(h: int, w: int, hr: int, wr: int) -> list[BayerSite]:
+    out, off = [], 0
+    for r0, c0, plane in ((0, 0, 2), (0, 1, 1), (1, 0, 1), (1, 1, 0)):  # R, G, G, B (planes in BGR order)
+        shape = ((h - r0 + 1) // 2, (w - c0 + 1) // 2)
+        M = np.array([[2 * wr / w, 0.0, (c0 + 0.5) * wr / w - 0.5], [0.0, 2 * hr / h, (r0 + 0.5) * hr / h - 0.5]])
+        out.append(BayerSite(r0, c0, plane, off, shape, M))
+        off += shape[0] * shape[1]
+    return out
 
 
 class CameraSim:
@@ -136,14 +190,15 @@ class CameraSim:
         xy = cam.undistort_points(np.stack([u.ravel(), v.ravel()], -1))
         d = np.column_stack([xy, np.ones(len(xy))])
         self.dirs_cam = d / np.linalg.norm(d, axis=1, keepdims=True)
-        self._plan = refine_plan(hi, wi)
+        self._plan = refine_plan(hi, wi, cfg.gbuffer_levels)
         self._dirsP = np.ascontiguousarray(self.dirs_cam[self._plan.order].T, dtype=np.float32)  # (3, N) plan order
         r2r = ((u.ravel() - cam.cx) ** 2 + (v.ravel() - cam.cy) ** 2) / (cam.cx**2 + cam.cy**2)
         self._vig_r = (1.0 - cfg.vignetting * r2r).astype(np.float32)  # vignetting at the render pixels
         self.shape = (cam.height, cam.width)
         # Per-triangle tables with one extra all-zero row: a miss (id -1) reads it.
         order = [2, 1, 0] if cfg.color else [0, 1, 2]  # shade straight into the output channel order
-        self._alb = np.vstack([scene.albedo[:, order] / np.pi, np.zeros((1, 3))]).astype(np.float32)
+        alb = np.vstack([scene.albedo[:, order] / np.pi, np.zeros((1, 3))]).astype(np.float32)
+        self._alb = np.ascontiguousarray(alb.T)  # (3, F + 1): one plane per channel (1-D gathers are fast)
         self._em = np.append(mt.emission(scene.material), 0.0).astype(np.float32)
         self._emissive = self._em > 0
         self._lamp_rgb = LAMP_RGB[order].astype(np.float32)
@@ -151,9 +206,11 @@ class CameraSim:
         self._dark = np.array([p.dark for p in scene.config.pieces])
         self._lamp_pos = np.array([lp.position for lp in scene.lamps]).reshape(-1, 3)
         self._lamp_pow = np.array([lp.power for lp in scene.lamps], np.float32)
-        n = cam.width * cam.height * (3 if cfg.color else 1)
+        n = cam.width * cam.height  # photosites: one colour each (Bayer RGGB) or mono
         self._buf = [np.empty(n, np.float32) for _ in range(3)]  # sensor-stage work buffers (reused)
         self._idx = np.empty(n, np.uint16)
+        self._mosaic = np.empty(self.shape, np.uint8)
+        self._sites = bayer_sites(*self.shape, *self.render_shape) if cfg.color else []
         self.info: dict[int, FrameInfo] = {}
 
     @property
@@ -183,33 +240,42 @@ class CameraSim:
         """G-buffer in plan order: (t (N,) 0 on a miss, triangle id (N,) -1 on a miss, normals (N, 3),
         world ray directions (3, N), rays cast)."""
         p = self._plan
-        nc, nf = p.n_coarse, p.n_fill
+        nc = p.n_coarse
         D = _mul(T_wc[:3, :3], self._dirsP)  # (3, N) world ray directions
         o = T_wc[:3, 3].astype(np.float32)
         n_pix = D.shape[1]
-        t = np.empty(n_pix, np.float32)
-        prim = np.empty(n_pix, np.int32)
-        nrm = np.empty((n_pix, 3), np.float32)
+        t = np.zeros(n_pix + 2, np.float32)  # two sentinel slots (pairs leaving the image)
+        prim = np.empty(n_pix + 2, np.int32)
+        prim[n_pix:] = (-2, -3)
+        nrm = np.zeros((n_pix + 2, 3), np.float32)
+        nd = np.zeros(n_pix + 2, np.float32)  # n . d of every known pixel
         t[:nc], prim[:nc], nrm[:nc] = self._cast(o, D[:, :nc])
-        a1, b1, a2, b2 = p.pairs
-        pc = prim[:nc]
-        same1 = pc[a1] == pc[b1]
-        src = np.where(same1, a1, a2)
-        ok = same1 | (pc[a2] == pc[b2])
-        ps = pc[src]
-        ns = np.take(nrm, src, axis=0)
-        den = _rowdot(ns, D[:, nc:nc + nf])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tf = t[src] * _rowdot(nrm[:nc], D[:, :nc])[src] / den  # ray/plane: t_s (n . d_s) / (n . d)
-        ok &= (ps < 0) | ((np.abs(den) > 1e-6) & (tf > 0) & np.isfinite(tf))
-        t[nc:nc + nf] = np.where(ps >= 0, tf, np.float32(0.0))
-        prim[nc:nc + nf], nrm[nc:nc + nf] = ps, ns
-        recast = np.concatenate([nc + np.flatnonzero(~ok), np.arange(nc + nf, n_pix)])
-        t[recast], prim[recast], nrm[recast] = self._cast(o, D[:, recast])
-        return t, prim, nrm, D, nc + len(recast)
+        nd[:nc] = _rowdot(nrm[:nc], D[:, :nc])
+        rays = nc
+        for lo, n, (a1, b1, a2, b2) in p.stages:
+            same1 = prim[a1] == prim[b1]
+            src = np.where(same1, a1, a2)
+            ok = same1 | (prim[a2] == prim[b2])
+            ps = prim[src]
+            ns = np.take(nrm, src, axis=0)
+            den = _rowdot(ns, D[:, lo:lo + n])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tf = t[src] * nd[src] / den  # ray/plane: t_s (n . d_s) / (n . d)
+            ok &= (ps == -1) | ((ps >= 0) & (np.abs(den) > 1e-6) & (tf > 0) & np.isfinite(tf))
+            t[lo:lo + n] = np.where(ps >= 0, tf, np.float32(0.0))
+            prim[lo:lo + n], nrm[lo:lo + n], nd[lo:lo + n] = ps, ns, den
+            recast = lo + np.flatnonzero(~ok)
+            if len(recast):
+                Dr = D[:, recast]
+                t[recast], prim[recast], nrm[recast] = self._cast(o, Dr)
+                nd[recast] = _rowdot(nrm[recast], Dr)
+                rays += len(recast)
+        t, prim, nrm, nd = t[:n_pix], prim[:n_pix], nrm[:n_pix], nd[:n_pix]
+        self._nd = nd  # for the shading of this frame
+        return t, prim, nrm, D, rays
 
     def radiance(self, t: float) -> tuple[np.ndarray, int, bool, int]:
-        """(linear radiance (N, 3) in output channel order, lamps in view, headlights on, rays cast) at time t."""
+        """(linear radiance (3, N) planes in output channel order, lamps in view, headlights on, rays cast)."""
         f32 = np.float32
         T_wi = self.traj.matrices(np.array([t]))[0]
         T_wc = T_wi @ self.T_imu_cam
@@ -219,51 +285,46 @@ class CameraSim:
         hit = prim >= 0
         head = self.headlights_on(t)
         # Lights relative to the camera centre: rows of Q (headlight pair as one source at its midpoint).
-        pos, power, eps = [], [], []
+        pos, power = [], []
         if head:
             pos.append(T_wi[:3, :3] @ HEADLIGHTS_BODY.mean(0) + T_wi[:3, 3] - o)
             power.append(self.cfg.headlight_power * len(HEADLIGHTS_BODY))
-            eps.append(1e-4)
         near = np.linalg.norm(self._lamp_pos - o, axis=1) <= LAMP_RANGE if len(self._lamp_pos) else np.zeros(0, bool)
         pos += list(self._lamp_pos[near] - o)
         power += list(self._lamp_pow[near])
-        eps += [1e-3] * int(near.sum())
-        nd = (nT * dT).sum(0)  # n . d
+        nd = self._nd  # n . d (from the G-buffer)
         E = np.zeros((2, len(th)), f32)  # headlight (white), lamps (warm)
         if pos:
             Q = np.array(pos, f32)
             axis = (T_wi[:3, :3] @ np.array([np.cos(0.05), 0.0, -np.sin(0.05)])).astype(f32)
             dP = _mul(np.vstack([Q, axis[None]]), dT)  # (K + 1, N): d . P_k and d . axis
-            nP = _mul(Q, nT)  # (K, N)
-            flip = np.where(nd + f32(1e-12) > 0, f32(-1.0), f32(1.0))  # normals towards the camera
-            inv = dP[:-1] * (f32(-2.0) * th)  # |X - P|^2 = t^2 - 2 t (d . P) + |P|^2, then 1 / |X - P|
-            inv += th * th
-            inv += (Q * Q).sum(1)[:, None]
-            np.maximum(inv, np.array(eps, f32)[:, None], out=inv)
-            np.sqrt(inv, out=inv)
-            np.divide(f32(1.0), inv, out=inv)
-            Ek = nP  # n . (P - X) with n towards the camera, then the irradiance
-            Ek *= flip
+            flip = np.copysign(f32(1.0), -nd)  # normals towards the camera
+            Ek = _mul(Q, nT * flip)  # (K, N): n . (P - X) = n . P - t (n . d) with n towards the camera
             Ek += th * np.abs(nd)
             np.maximum(Ek, f32(0.0), out=Ek)
-            Ek *= inv
-            Ek *= inv
-            Ek *= inv
-            Ek *= np.array(power, f32)[:, None]
+            r2 = dP[:-1] * (f32(-2.0) * th)  # |X - P|^2 = t^2 - 2 t (d . P) + |P|^2
+            r2 += th * th
+            r2 += (Q * Q).sum(1)[:, None]
+            np.maximum(r2, f32(1e-3), out=r2)  # lights are > 3 cm from any surface
+            r3 = np.sqrt(r2)
+            inv0 = f32(1.0) / r3[0]  # 1 / |X - P| of the first light (the headlights' cone)
+            r3 *= r2
+            Ek /= r3  # cos / d^2 (times |X - P| / |X - P|)
+            pw = np.array(power, f32)
             if head:
                 cone = f32(np.cos(np.radians(self.cfg.headlight_cone_deg)))
                 inner = f32(np.cos(np.radians(0.6 * self.cfg.headlight_cone_deg)))
-                cosa = (th * dP[-1] - f32(Q[0] @ axis)) * inv[0]
+                cosa = (th * dP[-1] - f32(Q[0] @ axis)) * inv0
                 cosa -= cone
                 cosa *= 1 / (inner - cone)
-                E[0] = Ek[0] * smoothstep(cosa)
-                Ek = Ek[1:]
+                E[0] = (pw[0] * Ek[0]) * smoothstep(cosa)
+                Ek, pw = Ek[1:], pw[1:]
             if len(Ek):
-                E[1] = Ek.sum(0)
+                E[1] = np.einsum("k,kn->n", pw, Ek)
         E[0] += f32(self.cfg.ambient)
         lamps_visible = 0
-        emissive = np.take(self._emissive, prim)
-        if emissive.any() and len(self._lamp_pos):
+        emissive = np.flatnonzero(np.take(self._emissive, prim))  # lamp pixels, plan positions
+        if len(emissive) and len(self._lamp_pos):
             X = (o[:, None] + dT[:, emissive] * th[emissive]).T
             lamps_visible = len(np.unique(np.argmin(((X[:, None, :] - self._lamp_pos[None]) ** 2).sum(-1), axis=1)))
         taus = []
@@ -280,39 +341,43 @@ class CameraSim:
             path = np.where(disc > 0, np.clip((-b + sq) / (2 * a), 0.0, far) - np.clip((-b - sq) / (2 * a), 0.0, far),
                             f32(0.0))
             taus.append(np.exp(-f32(cloud.extinction) * path))
-        # From here on in image (raster) order: the per-pixel albedo and the radiance.
+        # From here on in image (raster) order and planar (3, N): the per-pixel albedo and the radiance.
         inv = self._plan.inverse
+        em = self._em[prim[emissive]]
         prim = np.take(prim, inv)
-        L = np.take(self._alb, prim, axis=0)  # a miss (-1) reads the zero row
-        E3 = np.take(E[1], inv)[:, None] * self._lamp_rgb
-        E3 += np.take(E[0], inv)[:, None]
-        L *= E3
-        emissive = np.take(self._emissive, prim)
-        if emissive.any():
-            L[emissive] += self._em[prim[emissive]][:, None] * self._lamp_rgb
+        e_head, e_lamp = np.take(E[0], inv), np.take(E[1], inv)
+        L = np.empty((3, len(prim)), f32)
+        for c in range(3):
+            np.take(self._alb[c], prim, out=L[c])  # a miss (-1) reads the zero entry
+            L[c] *= e_lamp * self._lamp_rgb[c] + e_head
+        if len(emissive):
+            L[:, self._plan.order[emissive]] += self._lamp_rgb[:, None] * em
         air = f32(0.03 * self.cfg.headlight_power * (1.0 if head else 0.0) + 0.5 * self.cfg.ambient)
         for tau in taus:
-            tau = np.take(tau, inv)[:, None]
-            L = tau * L + (1 - tau) * air  # headlight air-light is white
+            tau = np.take(tau, inv)
+            L *= tau
+            L += (1 - tau) * air  # headlight air-light is white
         return L, lamps_visible, head, rays
 
     def _glare(self, L: np.ndarray) -> np.ndarray:
-        """Lens glare/bloom: very bright pixels (lamps) spread a wide halo (veiling glare)."""
+        """Lens glare/bloom: very bright pixels (lamps) spread a wide halo (veiling glare). L: (3, N) planes."""
         h, w = self.render_shape
-        if L.max() <= 2.0:
+        peak = L.max(0)
+        bright = np.flatnonzero(peak > 2.0)
+        if not len(bright):
             return L
-        img = np.maximum(L - np.float32(2.0), 0.0).reshape(h, w, 3)
-        small = cv2.resize(img, (max(w // 4, 1), max(h // 4, 1)), interpolation=cv2.INTER_AREA)
-        sh, sw = small.shape[:2]
+        sw, sh = max(w // 4, 1), max(h // 4, 1)
+        over = np.zeros((h * w, 3), np.float32)  # max(L - 2, 0): nonzero on the few bright pixels only
+        over[bright] = np.maximum(L[:, bright].T - np.float32(2.0), 0.0)
+        small = cv2.resize(over.reshape(h, w, 3), (sw, sh), interpolation=cv2.INTER_AREA).reshape(sh, sw, 3)
         sig = max(w, h) / 4 * 0.04
         # The wide (4 sigma) lobe is blurred on a 4x smaller image: same halo, 1/16 of the work.
         tiny = cv2.resize(small, (max(sw // 4, 1), max(sh // 4, 1)), interpolation=cv2.INTER_AREA)
         wide = cv2.resize(cv2.GaussianBlur(tiny, (0, 0), sig * sw / max(sw // 4, 1) / 4), (sw, sh),
-                          interpolation=cv2.INTER_LINEAR)
-        halo = cv2.GaussianBlur(small, (0, 0), sig) * 0.6 + wide * 0.4
-        halo = cv2.resize(halo, (w, h), interpolation=cv2.INTER_LINEAR).reshape(-1, 3)
-        halo *= np.float32(self.cfg.glare)
-        L += halo
+                          interpolation=cv2.INTER_LINEAR).reshape(sh, sw, 3)
+        halo = (cv2.GaussianBlur(small, (0, 0), sig).reshape(sh, sw, 3) * 0.6 + wide * 0.4) * np.float32(self.cfg.glare)
+        for c in range(3):
+            L[c] += cv2.resize(np.ascontiguousarray(halo[..., c]), (w, h), interpolation=cv2.INTER_LINEAR).ravel()
         return L
 
     def frame(self, k: int) -> Image:
@@ -328,32 +393,38 @@ class CameraSim:
         L = self._glare(L)
         # Converged auto exposure, metered on the expected image at the render resolution:
         # mean(min(U sensitivity / full_well, 1 / exposure_min)) with U = L * vignetting.
-        U = L * self._vig_r[:, None]
+        U = L * self._vig_r
         c = cfg.sensitivity / cfg.full_well
         meter = float(np.minimum(U, f32(1.0 / (cfg.exposure_min * c))).mean()) * c
         want = cfg.ae_target / max(meter, 1e-12)
         exposure = float(np.clip(want, cfg.exposure_min, cfg.exposure_max))
         gain = float(np.clip(want / exposure, 1.0, cfg.gain_max))
         if not cfg.color:
-            U = np.einsum("nc,c->n", U, self._luma)[:, None]
+            U = np.einsum("c,cn->n", self._luma, U)[None]
         h, w = self.shape
-        ch = U.shape[1]
-        # Electrons S at the render pixels (vignetting is smooth), upsampled to the sensor's pixels, in
-        # output units: q = kS + offset with k = gain / full_well * (LUT_N - 1) (the 8-bit LUT's index).
+        hr, wr = self.render_shape
+        # Electrons S at the render pixels (vignetting is smooth), resampled (bilinear) at the sensor's
+        # photosites, in output units: q = kS + offset with k = gain / full_well * (LUT_N - 1) (the LUT index).
         kq = gain / cfg.full_well * (_LUT_N - 1)
         U *= f32(cfg.sensitivity * exposure * kq)
         U += f32(_LUT_OFF)
-        Sr = U.reshape(*self.render_shape, ch)
+        planes = U.reshape(-1, hr, wr)
         S, V, noise = self._buf
-        if self.render_shape != self.shape:
-            out = cv2.resize(Sr, (w, h), dst=S.reshape(h, w, ch) if ch > 1 else S.reshape(h, w),
-                             interpolation=cv2.INTER_LINEAR)
-            if not np.shares_memory(out, S):  # cv2 reallocated (it should not): copy
+        if cfg.color:  # each photosite sees one colour of an RGGB colour filter array: sample its plane there
+            for site in self._sites:
+                dst = S[site.offset:site.offset + site.shape[0] * site.shape[1]].reshape(site.shape)
+                out = cv2.warpAffine(planes[site.plane], site.M, site.shape[::-1], dst=dst,
+                                     flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+                if not np.shares_memory(out, dst):  # cv2 reallocated (it should not): copy
+                    dst[:] = out
+        elif self.render_shape != self.shape:
+            out = cv2.resize(planes[0], (w, h), dst=S.reshape(h, w), interpolation=cv2.INTER_LINEAR)
+            if not np.shares_memory(out, S):
                 S[:] = out.ravel()
         else:
-            S[:] = Sr.ravel()
+            S[:] = planes[0].ravel()
         np.minimum(S, f32(cfg.full_well * kq + _LUT_OFF), out=S)  # full well
-        # Shot + read noise: sigma_q = k sqrt(S + r^2) = sqrt(k) sqrt(q - offset + k r^2).
+        # Shot + read noise per photosite: sigma_q = k sqrt(S + r^2) = sqrt(k) sqrt(q - offset + k r^2).
         cv2.setRNGSeed(int(rng.integers(1, 2**31 - 1)))  # cv2.randn: 4x faster than numpy here
         cv2.randn(noise, 0.0, float(np.sqrt(kq)))
         np.add(S, f32(kq * cfg.read_noise**2 - _LUT_OFF), out=V)
@@ -364,7 +435,13 @@ class CameraSim:
         if kq * cfg.read_noise * 40 > _LUT_OFF or cfg.full_well * kq + _LUT_OFF + 40 * sig_max > 2**16 - 1:
             np.clip(S, 0, 2**16 - 1, out=S)  # only for configs outside the table's margins
         np.copyto(self._idx, S, casting="unsafe")
-        img = np.take(_LUT16, self._idx)
+        img = np.take(_LUT16, self._idx)  # sRGB curve + 8 bit per photosite
+        if cfg.color:  # interleave the four sites into the raw mosaic, then bilinear demosaicing
+            mos = self._mosaic
+            for site in self._sites:
+                mos[site.r0::2, site.c0::2] = img[site.offset:site.offset + site.shape[0] * site.shape[1]].reshape(
+                    site.shape)
+            img = cv2.cvtColor(mos, cv2.COLOR_BayerBG2BGR)  # OpenCV's name for R at (0, 0)
         arr, enc = (img.reshape(h, w, 3), "bgr8") if cfg.color else (img.reshape(h, w), "mono8")
         if cfg.jpeg_quality > 0:
             ok, buf = cv2.imencode(".jpg", arr, [cv2.IMWRITE_JPEG_QUALITY, int(cfg.jpeg_quality)])

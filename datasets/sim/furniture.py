@@ -1,6 +1,8 @@
 """Mine furniture with real geometry: U-steel arch sets / W-straps, roof bolts with plates, cables on
 hangers, ventilation duct, belt conveyor, equipment boxes with reflective plates, corridor doors,
 mine lamps. Everything is placed along the centreline in (lateral, up) section coordinates.
+Wire-mesh panels are built from the lining grid (roadway.mesh_panels); rib furniture (cables,
+conveyor, boxes) and the supports leave a gap at a junction's mouth.
 """
 
 from __future__ import annotations
@@ -62,7 +64,8 @@ def roof_bolts(cfg: RoadwayConfig, cl: Centreline, stations: np.ndarray) -> list
     B = np.cross(N, T)
     axes = np.stack([T, B, N], axis=-1).reshape(-1, 3, 3)
     P, N = P.reshape(-1, 3), N.reshape(-1, 3)
-    plates = boxes(P + 0.006 * N, axes, [0.075, 0.075, 0.006], mt.MAT["steel"])
+    gap = cfg.mesh_gap if cfg.wire_mesh and cfg.section != "corridor" else 0.0  # plates hold the mesh
+    plates = boxes(P + (gap + 0.006) * N, axes, [0.075, 0.075, 0.006], mt.MAT["steel"])
     tails = boxes(P + 0.04 * N, axes, [0.012, 0.012, 0.035], mt.MAT["steel"])
     return [plates, tails]
 
@@ -77,7 +80,23 @@ def _circle(r: float, n: int) -> np.ndarray:
     return np.stack([r * np.cos(a), r * np.sin(a)], -1)
 
 
-def furniture(cfg: RoadwayConfig, cl: Centreline, edges: np.ndarray, rng: np.random.Generator) -> list[Part]:
+def _outside(s: np.ndarray, gaps: list[tuple[float, float, str]], side: str) -> np.ndarray:
+    ok = np.ones(len(s), bool)
+    for a, b, g_side in gaps:
+        if g_side == side:
+            ok &= (s < a) | (s > b)
+    return ok
+
+
+def _runs(s: np.ndarray, ok: np.ndarray) -> list[np.ndarray]:
+    """Contiguous runs of ``s`` where ``ok`` (continuous furniture is split at the gaps)."""
+    cut = np.nonzero(np.diff(ok.astype(int)) != 0)[0] + 1
+    return [r for r, o in zip(np.split(s, cut), np.split(ok, cut), strict=True) if o[0] and len(r) >= 2]
+
+
+def furniture(cfg: RoadwayConfig, cl: Centreline, edges: np.ndarray, rng: np.random.Generator,
+              gaps: list[tuple[float, float, str]] = ()) -> list[Part]:
+    """Continuous and periodic furniture; ``gaps`` (s0, s1, 'left'/'right'): no rib furniture on that side there."""
     parts: list[Part] = []
     half, L = cfg.width / 2, cl.length
     roof_h = cfg.height if cfg.section != "arch" else cfg.wall_height + half
@@ -88,24 +107,27 @@ def furniture(cfg: RoadwayConfig, cl: Centreline, edges: np.ndarray, rng: np.ran
         path, _, lat, up = _along(cl, s_all, y, z)
         parts.append(tube(path, lat, up, _circle(0.4, 16), mt.MAT["duct"], caps=True))
     if cfg.cables:  # three cables on hangers (every 2 m) along the left rib, sagging between hangers
-        sag = 0.04 * 4 * (s_all % 2.0) / 2.0 * (1 - (s_all % 2.0) / 2.0)
-        for k, h in enumerate((1.55, 1.7, 1.85)):
-            path, _, lat, up = _along(cl, s_all, half - 0.12 - 0.03 * k, h - sag)
-            parts.append(tube(path, lat, up, _circle(0.02, 6), mt.MAT["cable"], caps=True))
+        for run in _runs(s_all, _outside(s_all, gaps, "left")):
+            sag = 0.04 * 4 * (run % 2.0) / 2.0 * (1 - (run % 2.0) / 2.0)
+            for k, h in enumerate((1.55, 1.7, 1.85)):
+                path, _, lat, up = _along(cl, run, half - 0.12 - 0.03 * k, h - sag)
+                parts.append(tube(path, lat, up, _circle(0.02, 6), mt.MAT["cable"], caps=True))
         sh = np.arange(1.0, L - 1.0, 2.0)
+        sh = sh[_outside(sh, gaps, "left")]
         c, tan, lat, up = _along(cl, sh, half - 0.08, 1.9)
         parts.append(boxes(c, np.stack([tan, lat, up], -1), [0.015, 0.08, 0.02], mt.MAT["steel"]))
     if cfg.conveyor:  # belt conveyor along the right rib: rails + belt continuous, stands every 1.5 m
         yc = -(half - 0.75)
-        for dy in (-0.5, 0.5):
-            path, _, lat, up = _along(cl, s_all, yc + dy, 0.75)
-            parts.append(tube(path, lat, up, np.array([[-0.03, -0.06], [0.03, -0.06], [0.03, 0.06], [-0.03, 0.06]]),
-                              mt.MAT["steel"], caps=True))
-        path, _, lat, up = _along(cl, s_all, yc, 0.83)
-        parts.append(tube(path, lat, up, np.array([[-0.45, -0.01], [0.45, -0.01], [0.45, 0.01], [-0.45, 0.01]]),
-                          mt.MAT["belt"], caps=True))
+        for run in _runs(s_all, _outside(s_all, gaps, "right")):
+            for dy in (-0.5, 0.5):
+                path, _, lat, up = _along(cl, run, yc + dy, 0.75)
+                parts.append(tube(path, lat, up, np.array([[-0.03, -0.06], [0.03, -0.06], [0.03, 0.06],
+                                                           [-0.03, 0.06]]), mt.MAT["steel"], caps=True))
+            path, _, lat, up = _along(cl, run, yc, 0.83)
+            parts.append(tube(path, lat, up, np.array([[-0.45, -0.01], [0.45, -0.01], [0.45, 0.01], [-0.45, 0.01]]),
+                              mt.MAT["belt"], caps=True))
         st = np.arange(1.0, L - 1.0, 1.5)
-        st = st[~piece_flags(cfg, st, edges, "smooth")]
+        st = st[~piece_flags(cfg, st, edges, "smooth") & _outside(st, gaps, "right")]
         for dy in (-0.5, 0.5):
             c, tan, lat, up = _along(cl, st, yc + dy, 0.36)
             parts.append(boxes(c, np.stack([tan, lat, up], -1), [0.03, 0.03, 0.36], mt.MAT["steel"]))
@@ -117,6 +139,8 @@ def furniture(cfg: RoadwayConfig, cl: Centreline, edges: np.ndarray, rng: np.ran
         if len(sb):
             sb = sb + rng.uniform(-1.0, 1.0, len(sb))
             hx = rng.uniform(0.4, 0.7, len(sb))
+            ok = _outside(sb - hx, gaps, "left") & _outside(sb + hx, gaps, "left")
+            sb, hx = sb[ok], hx[ok]
             c, tan, lat, up = _along(cl, sb, half - 0.4, 0.45)
             parts.append(boxes(c, np.stack([tan, lat, up], -1), np.stack([hx, np.full_like(hx, 0.35),
                                                                           np.full_like(hx, 0.45)], -1),

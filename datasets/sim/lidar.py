@@ -5,6 +5,10 @@ Geometry (VLP-16 user manual): 16 lasers at -15..+15 deg in 2 deg steps, fired i
 10 Hz); the head spins clockwise seen from above. Each ray is cast from the LiDAR pose at its own
 firing time and reported in that instantaneous LiDAR frame, as the sensor does.
 
+Wire mesh (panels a few cm off the roof and upper ribs): a ray that hits a panel passes through to
+the rock behind with probability ``mesh_pass`` (drawn per ray from its own seeded stream, also in
+noiseless mode), else it returns from the mesh: real scans hold a mix of mesh and rock points.
+
 Return model: a return is kept with probability p_graze(incidence) * p_power(albedo cos(inc) / r^2);
 range noise N(0, range_sigma); calibrated reflectivity = 100 albedo cos(inc) (+ retro-reflectors
 100-255). Dust: Beer-Lambert free path ~ Exp(extinction) inside each cloud gives a spurious short
@@ -71,6 +75,7 @@ class LidarSim:
         self.seed, self.noiseless = seed, noiseless
         self.dirs, self.toff, self.ring = ray_pattern(cfg)
         self._retro = mt.retro(scene.material)
+        self._mesh = mt.wire_mesh(scene.material)
         self._gray = scene.albedo.mean(1)
 
     @property
@@ -105,6 +110,18 @@ class LidarSim:
         t0 = k * self.period
         o, d = self.world_rays(t0)
         t_hit, prim, nrm = self.scene.cast(o, d)
+        n_mesh = n_pass = 0
+        if cfg.mesh_pass > 0 and self._mesh.any():  # wire mesh: a fixed fraction of its rays reach the rock
+            on_mesh = self._mesh[np.where(prim >= 0, prim, 0)] & (prim >= 0)
+            if on_mesh.any():
+                u = np.random.default_rng([self.seed, 6, k]).random(len(prim))  # own stream: other draws unchanged
+                idx = np.nonzero(on_mesh & (u < cfg.mesh_pass))[0]
+                t1 = t_hit[idx].astype(np.float64) + 1e-3  # restart 1 mm beyond the panel
+                t2, p2, n2 = self.scene.cast(o[idx] + t1[:, None] * d[idx], d[idx])
+                t_hit = t_hit.astype(np.float64)
+                t_hit[idx] = t1 + t2
+                prim[idx], nrm[idx] = p2, n2
+                n_pass = len(idx)
         hit = prim >= 0
         prim_c = np.where(hit, prim, 0)
         cos_inc = np.abs((nrm * d).sum(1))
@@ -118,6 +135,7 @@ class LidarSim:
             power = albedo * cos_inc / np.maximum(r, 1e-3) ** 2
             p_power = 1.0 / (1.0 + (cfg.power_threshold / np.maximum(power, 1e-12)) ** 4)
             keep &= rng.random(len(r)) < p_graze * p_power
+        n_mesh = int((keep & self._mesh[prim_c]).sum())  # returns from the wire mesh
         intensity = 100.0 * albedo * cos_inc
         intensity = np.where(self._retro[prim_c], 150.0 + 100.0 * cos_inc, intensity)
         n_dust = 0
@@ -140,5 +158,5 @@ class LidarSim:
             stamp=float(stamp), xyz=xyz, intensity=np.clip(intensity[keep], 0, 255).astype(np.float32),
             ring=self.ring[keep].copy(), t_offset=self.toff[keep].astype(np.float32), topic="lidar",
             frame_id="velodyne", meta={"index": k, "n_rays": len(r), "t_true": t0,
-                                       "n_dust": n_dust},
+                                       "n_dust": n_dust, "n_mesh": n_mesh, "n_mesh_pass": n_pass},
         )

@@ -39,6 +39,7 @@ MATERIALS: list[Material] = [
     Material("lamp", (0.9, 0.9, 0.85), 0.0, emission=1500.0),
     Material("reflector", (0.7, 0.7, 0.2), 0.05, retro=True),
     Material("end_wall", (0.05, 0.05, 0.05), 0.4),
+    Material("wire_mesh", (0.16, 0.15, 0.14), 0.55),  # welded steel mesh panels (texture as roof_mesh)
 ]
 MAT = {m.name: i for i, m in enumerate(MATERIALS)}
 
@@ -53,6 +54,10 @@ def triangle_albedo(mat_ids: np.ndarray, rng: np.random.Generator) -> np.ndarray
 
 def emission(mat_ids: np.ndarray) -> np.ndarray:
     return np.array([m.emission for m in MATERIALS], dtype=np.float32)[mat_ids]
+
+
+def wire_mesh(mat_ids: np.ndarray) -> np.ndarray:
+    return np.asarray(mat_ids) == MAT["wire_mesh"]
 
 
 def retro(mat_ids: np.ndarray) -> np.ndarray:

@@ -38,6 +38,18 @@ class Piece:
 
 
 @dataclass
+class JunctionConfig:
+    """A branch roadway (same cross-section) off the main line: a stub with a closed end whose mouth is
+    an opening in the main roadway's rib. Switch off with ``--set roadway.junction.enabled=false``."""
+
+    enabled: bool = False
+    s: float = 30.0  # m, chainage where the branch axis leaves the main centreline
+    angle_deg: float = 75.0  # deg between the main line (forward) and the branch axis (45-135)
+    side: Literal["left", "right"] = "left"
+    length: float = 20.0  # m along the branch axis, from the main centreline to the closed end
+
+
+@dataclass
 class RoadwayConfig:
     section: SectionKind = "rect"
     width: float = 4.5  # m
@@ -61,6 +73,10 @@ class RoadwayConfig:
     recess_width: float = 1.5  # m along the wall
     recess_depth: float = 0.5  # m into the wall
     recess_height: float = 2.2  # m
+    wire_mesh: bool = True  # wire-mesh panels (real geometry) under the roof and upper ribs of supported pieces
+    mesh_gap: float = 0.02  # m, panels hang this far off the rock (the bolt plates hold them)
+    mesh_rib_from: float = 0.5  # panels reach down the ribs to this fraction of the wall height
+    junction: JunctionConfig = field(default_factory=JunctionConfig)
     pieces: list[Piece] = field(default_factory=list)
 
 
@@ -104,6 +120,7 @@ class LidarConfig:
     grazing_deg: float = 84.0  # deg incidence where the return probability reaches 0 ramps from ~72 deg
     power_threshold: float = 1.5e-5  # albedo*cos/r^2 below which returns vanish (~100 m on 15 % targets)
     dust_intensity: float = 3.0  # calibrated reflectivity of a dust return
+    mesh_pass: float = 0.7  # fraction of the rays hitting wire mesh that reach the rock behind (our choice)
     time_offset: float = 0.0  # s, t_imu = t_lidar + offset
     stamp_jitter: float = 0.0  # s, sigma of the scan stamp jitter
     mount_xyz: list[float] = field(default_factory=lambda: [0.10, 0.0, 0.30])  # m, LiDAR in the IMU frame
@@ -117,6 +134,7 @@ class CameraConfig:
     height: int = 720
     rate_hz: float = 30.0
     render_scale: float = 0.0  # shading resolution / image resolution (0: 1 up to 640x360, else 0.5)
+    gbuffer_levels: int = 2  # adaptive G-buffer: rays on every 2**levels-th render pixel first, then refined
     hfov_deg: float = 95.0  # deg horizontal field of view (ZED 2i ~ 110 wide-angle; 95 after rectification)
     distortion: list[float] = field(default_factory=lambda: [-0.04, 0.008, 0.0004, -0.0003])  # radtan k1 k2 p1 p2
     color: bool = True  # bgr8 (else mono8)
@@ -175,9 +193,9 @@ def _corridor() -> SimConfig:
     r.lamp_spacing = 10.0
     r.lamp_power = 4.0
     r.pieces = [
-        Piece("hall_a", 22.0, supports="none"),
-        Piece("corner", 8.0, turn_deg=90.0, supports="none"),
-        Piece("hall_b", 18.0, supports="none", stop_s=3.0),
+        Piece("hall_a", 25.0, supports="none"),  # the corner sits between a niche (24 m) and a door (28 m)
+        Piece("corner", 2.5, turn_deg=90.0, supports="none"),  # R = 1.6 m: yaw rate ~0.5 rad/s at 0.8 m/s
+        Piece("hall_b", 20.5, supports="none", stop_s=3.0),
         Piece("dim", 14.0, supports="none", lamps=False),
     ]
     cfg.trajectory.lateral_offset = 0.0
@@ -203,6 +221,7 @@ def _roadway() -> SimConfig:
         Piece("dust", 30.0, dust=True, grade_deg=-2.0),
         Piece("face_run", 40.0, speed=1.3),
     ]
+    cfg.roadway.junction = JunctionConfig(enabled=True, s=28.0, angle_deg=75.0, side="left", length=20.0)
     return cfg
 
 

@@ -5,6 +5,12 @@ horizontal chainage ``s``: curvature and grade of each :class:`~.presets.Piece` 
 ``blend`` metres with a quintic smoothstep, so heading and slope are C2 in ``s``; ``xyz(s)`` is the
 integral of (cos psi, sin psi, tan grade). The cross-section lives in the (lateral, up) plane,
 lateral = (-sin psi, cos psi, 0) pointing left.
+
+Wire mesh (:func:`mesh_panels`): in supported, non-smooth pieces a thin open surface ``mesh_gap``
+(2 cm) inside the roof and the upper ribs (an offset copy of the lining grid, so it follows the
+relief), held by the bolt plates; the LiDAR passes a fixed fraction of its rays through it (see
+lidar.py), the camera sees it (same texture statistics as the roof_mesh lining it covers).
+Junction (optional, ``roadway.junction``): a branch stub off the main line, see junction.py.
 """
 
 from __future__ import annotations
@@ -166,6 +172,7 @@ class Scene:
     lamps: list[Lamp] = field(default_factory=list)
     dust: list[DustCloud] = field(default_factory=list)
     piece_edges: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    branches: list = field(default_factory=list)  # junction.Branch: side roadways off the main line
     _raycaster: object = None
 
     @property
@@ -227,7 +234,23 @@ def piece_flags(cfg: RoadwayConfig, s: np.ndarray, edges: np.ndarray, attr: str)
     return np.array([bool(getattr(p, attr)) for p in cfg.pieces])[idx]
 
 
-def _lining(cfg: RoadwayConfig, cl: Centreline, edges: np.ndarray, seed: int) -> Part:
+@dataclass
+class LiningGrid:
+    """The lining's vertex grid before meshing: rings at chainages ``s`` x profile vertices."""
+
+    s: np.ndarray  # (k,)
+    V: np.ndarray  # (k, m, 3) world vertices
+    N: np.ndarray  # (k, m, 3) inward unit normals of the ideal profile (world)
+    part: np.ndarray  # (m,) FLOOR / WALL / ROOF
+    prof: np.ndarray  # (m, 2) ideal profile (lateral, up)
+
+
+def _lining(cfg: RoadwayConfig, cl: Centreline, edges: np.ndarray, seed: int,
+            floor_flat=None) -> tuple[Part, np.ndarray, LiningGrid]:
+    """Lining mesh, the part label of each face (FLOOR/WALL/ROOF; -1 on the end walls) and its grid.
+
+    ``floor_flat(s) -> (k,)`` weights scale the floor's relief and ruts ring by ring (0: a level floor,
+    used where a junction's floors overlap)."""
     prof, part = section_profile(cfg)
     nrm = profile_normals(prof)
     s = np.arange(0.0, cl.length + 1e-9, cfg.ds)
@@ -246,6 +269,8 @@ def _lining(cfg: RoadwayConfig, cl: Centreline, edges: np.ndarray, seed: int) ->
     on_floor = part[None] == FLOOR
     ruts = sum(np.exp(-(((y - c) / 0.18) ** 2)) for c in (-1.05, 0.05))  # wheel tracks, 1.1 m gauge
     disp = disp - np.where(on_floor, cfg.rut_depth * ruts, 0.0)
+    if floor_flat is not None:
+        disp = np.where(prof[None, :, 1] == 0.0, disp * floor_flat(s)[:, None], disp)
     if cfg.recess_every > 0:  # wall recesses (niches) midway between doors, alternating sides
         centres = np.arange(cfg.recess_every / 2, cl.length - 2.0, cfg.recess_every)
         if len(centres):
@@ -258,6 +283,7 @@ def _lining(cfg: RoadwayConfig, cl: Centreline, edges: np.ndarray, seed: int) ->
     py = prof[None, :, 0] + disp * nrm[None, :, 0]
     pz = prof[None, :, 1] + disp * nrm[None, :, 1]
     V = xyz[:, None, :] + py[..., None] * lat[:, None, :] + pz[..., None] * up[:, None, :]
+    grid = LiningGrid(s, V, nrm[None, :, 0, None] * lat[:, None, :] + nrm[None, :, 1, None] * up[:, None, :], part, prof)
     V = V.reshape(-1, 3)
     F = grid_faces(k, m, closed=True)
     # Material of each face from its ring's piece and its profile vertex's part.
@@ -280,7 +306,26 @@ def _lining(cfg: RoadwayConfig, cl: Centreline, edges: np.ndarray, seed: int) ->
     V = np.vstack([V, V[:m].mean(0), V[-m:].mean(0)])
     F = np.vstack([F, caps])
     mats = np.concatenate([mats, np.full(len(caps), mt.MAT["end_wall"])]).astype(np.int16)
-    return V, F, mats
+    face_part = np.concatenate([p, np.full(len(caps), -1)])
+    return (V, F, mats), face_part, grid
+
+
+def mesh_panels(cfg: RoadwayConfig, grid: LiningGrid, supported: np.ndarray) -> Part:
+    """Wire-mesh panels: the lining's roof and upper ribs offset ``mesh_gap`` inwards, on the rings where
+    ``supported`` (contiguous runs of rings; a thin open surface, one layer of triangles)."""
+    wall_top = cfg.wall_height if cfg.section == "arch" else cfg.height
+    sel = (grid.part == ROOF) | ((grid.part == WALL) & (grid.prof[:, 1] >= cfg.mesh_rib_from * wall_top))
+    idx = np.nonzero(sel)[0]  # contiguous in the closed profile: right rib up, roof, left rib down
+    V = grid.V[:, idx] + cfg.mesh_gap * grid.N[:, idx]
+    parts: list[Part] = []
+    on = np.concatenate([[False], supported, [False]])
+    starts, ends = np.nonzero(on[1:] & ~on[:-1])[0], np.nonzero(~on[1:] & on[:-1])[0]
+    for a, b in zip(starts, ends, strict=True):
+        if b - a >= 2:
+            Vr = V[a:b].reshape(-1, 3)
+            F = grid_faces(b - a, len(idx), closed=False)
+            parts.append((Vr, F, np.full(len(F), mt.MAT["wire_mesh"], np.int16)))
+    return concat(parts) if parts else (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int16))
 
 
 def build_scene(cfg: RoadwayConfig, seed: int = 0) -> Scene:
@@ -292,17 +337,54 @@ def build_scene(cfg: RoadwayConfig, seed: int = 0) -> Scene:
     edges = np.concatenate([[0.0], np.cumsum([p.length for p in cfg.pieces])])
     from lvio.datasets.sim.furniture import arch_sets, furniture, lamps_along, roof_bolts, support_stations
 
-    parts = [_lining(cfg, cl, edges, seed)]
+    branch, flat = None, None
+    gaps: list[tuple[float, float, str]] = []  # (s0, s1, side): the mouth of a junction, no rib furniture there
+    if cfg.junction.enabled:
+        from lvio.datasets.sim.junction import level_near, plan_branch
+
+        branch = plan_branch(cfg, cl)
+        gaps.append((branch.mouth[0] - 0.3, branch.mouth[1] + 0.3, cfg.junction.side))
+        flat = level_near(*branch.mouth)
+    lining, face_part, grid = _lining(cfg, cl, edges, seed, flat)
+    parts = [lining]
     for kind, roof_only, depth, width in (("arch_sets", False, 0.12, 0.11), ("straps", True, 0.03, 0.25)):
         st = support_stations(cfg, cl, edges, kind)
+        for a, b, _ in gaps:  # no sets across the opening
+            st = st[(st < a) | (st > b)]
         if len(st):
             parts += arch_sets(cfg, cl, st, roof_only, depth, width)
             parts += roof_bolts(cfg, cl, st)
-    parts += furniture(cfg, cl, edges, rng)
+    parts += furniture(cfg, cl, edges, rng, gaps)
     lamps, lamp_parts = lamps_along(cfg, cl, edges)
     parts += lamp_parts
     V, F, M = concat(parts)
     albedo = mt.triangle_albedo(M, rng)
+    removable = np.zeros(len(F), bool)  # main faces a junction may cut: lining ribs and roof, wire mesh
+    removable[:len(face_part)] = (face_part == WALL) | (face_part == ROOF)
+    extra: list[tuple[Part, np.random.Generator, bool]] = []  # appended parts, own albedo streams
+    if cfg.wire_mesh and cfg.section != "corridor":
+        idx = np.clip(np.searchsorted(edges, grid.s, side="right") - 1, 0, len(cfg.pieces) - 1)
+        supported = np.array([p.supports != "none" and not p.smooth for p in cfg.pieces])[idx]
+        extra.append((mesh_panels(cfg, grid, supported),
+                      np.random.default_rng([seed, 17]), True))
+    drop = np.zeros(len(F), bool)
+    for part, prng, cuttable in extra:
+        Vp, Fp, Mp = part
+        F = np.vstack([F, Fp + len(V)])
+        V = np.vstack([V, Vp])
+        M = np.concatenate([M, Mp])
+        albedo = np.vstack([albedo, mt.triangle_albedo(Mp, prng)])
+        removable = np.concatenate([removable, np.full(len(Fp), cuttable)])
+    if branch is not None:
+        from lvio.datasets.sim.junction import build_junction
+
+        drop, (bV, bF, bM) = build_junction(cfg, cl, branch, V, F, removable, seed)
+        F = np.vstack([F, bF + len(V)])
+        V = np.vstack([V, bV])
+        M = np.concatenate([M, bM])
+        albedo = np.vstack([albedo, mt.triangle_albedo(bM, np.random.default_rng([seed, 19]))])
+        drop = np.concatenate([drop, np.zeros(len(bF), bool)])
+        F, M, albedo = F[~drop], M[~drop], albedo[~drop]
     segments: list[Segment] = []
     dust: list[DustCloud] = []
     for p, a, b in zip(cfg.pieces, edges[:-1], edges[1:], strict=True):
@@ -318,4 +400,8 @@ def build_scene(cfg: RoadwayConfig, seed: int = 0) -> Scene:
             c, tan, lat, up = cl.at(np.array([mid]))
             dust.append(DustCloud(c[0] + 1.5 * up[0], np.stack([tan[0], lat[0], up[0]], -1),
                                   np.array([0.35 * (b - a), cfg.width / 2, 1.6]), 0.12))
-    return Scene(V.astype(np.float32), F.astype(np.int32), M, albedo, cl, cfg, segments, lamps, dust, edges)
+    if branch is not None:
+        segments.append(Segment(branch.name, "junction", *branch.mouth))
+        segments.sort(key=lambda g: g.s0)
+    return Scene(V.astype(np.float32), F.astype(np.int32), M.astype(np.int16), albedo.astype(np.float32), cl, cfg,
+                 segments, lamps, dust, edges, [branch] if branch is not None else [])

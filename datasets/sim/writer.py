@@ -82,7 +82,15 @@ def write_outputs(ds: SimDataset, out: Path, fmt: str = "bag", image_format: str
     for name in ("calibration.yaml", "groundtruth.tum", "scene.ply", "reference_cloud.ply", "preview.png"):
         rep.files[name] = _size(out / name)
     rep.wall_s = time.perf_counter() - t_all
-    manifest = {
+    manifest = build_manifest(ds, rep)
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=float))
+    rep.files["manifest.json"] = _size(out / "manifest.json")
+    return rep
+
+
+def build_manifest(ds: SimDataset, rep: WriteReport) -> dict:
+    """The JSON manifest: frames, topics, named segments (incl. junctions), branches, stops, stats, config."""
+    return {
         "preset": ds.config.preset, "seed": ds.config.seed, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "frames": {"world": "z up, roadway starts at the origin heading +x", "body": "IMU (x forward, y left, z up)",
                    "groundtruth": "T_world_imu at IMU rate (TUM: t x y z qx qy qz qw)",
@@ -90,12 +98,11 @@ def write_outputs(ds: SimDataset, out: Path, fmt: str = "bag", image_format: str
         "time_range": list(ds.time_range), "length_m": ds.scene.centreline.length,
         "topics": {k: {"count": v.count, "rate_hz": v.rate_hz, "msgtype": v.msgtype} for k, v in ds.topics().items()},
         "segments": [asdict(s) for s in ds.scene.segments],
+        "branches": [{"name": b.name, "s": b.s, "origin": b.origin.tolist(), "direction": b.direction.tolist(),
+                      "length_m": b.length, "mouth_s": list(b.mouth)} for b in ds.scene.branches],
         "stops": [list(s) for s in ds.trajectory.speed.stops],
         "stats": asdict(ds.stats()), "report": asdict(rep), "config": to_dict(ds.config),
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=float))
-    rep.files["manifest.json"] = _size(out / "manifest.json")
-    return rep
 
 
 def segment_time(ds: SimDataset, kind: str, frac: float = 0.5) -> float | None:
