@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from lvio.enhance.gamma import noise_sigma
+from lvio.enhance.parallel import run_rows
 
 
 @dataclass
@@ -51,13 +52,27 @@ class DenoiseState:
     static_fraction: float = 0.0  # fraction of pixels averaged with the history (kappa < 1)
 
 
+_D = np.arange(256, dtype=np.float64)
+
+
+def _kappa(sigma: float, cfg: TemporalDenoiseConfig) -> np.ndarray:
+    """kappa(d) for d = 0..255 (plain ufuncs: np.clip's overhead is 10x this 256-entry work)."""
+    w = min(max(float(cfg.weight), 0.0), 1.0)
+    ks = max(cfg.motion_k * sigma, 1e-3)
+    ramp = np.minimum(np.maximum((_D - ks) * (1.0 / ks), 0.0), 1.0)
+    return ramp * (1.0 - w) + w
+
+
 def gain_lut(sigma: float, cfg: TemporalDenoiseConfig) -> np.ndarray:
     """uint8 LUT: |x_t - y_{t-1}| (8-bit levels) -> 255 kappa (the newest frame's weight)."""
-    w = float(np.clip(cfg.weight, 0.0, 1.0))
-    ks = max(cfg.motion_k * sigma, 1e-3)
-    d = np.arange(256, dtype=np.float64)
-    kappa = w + (1.0 - w) * np.clip((d - ks) / ks, 0.0, 1.0)
-    return np.round(255.0 * kappa).astype(np.uint8)
+    return np.round(255.0 * _kappa(sigma, cfg)).astype(np.uint8)
+
+
+def pull_lut(sigma: float, cfg: TemporalDenoiseConfig) -> np.ndarray:
+    """uint8 LUT: ``d = |x_t - y_{t-1}|`` -> ``q = d - round(kappa(d) d)``, how far the output stays
+    from the newest frame towards the history (kappa depends on ``d`` alone, so gain and product are
+    one table)."""
+    return (_D - np.round(_kappa(sigma, cfg) * _D)).astype(np.uint8)
 
 
 def temporal_denoise(
@@ -66,18 +81,30 @@ def temporal_denoise(
     """One step of the recursive filter on 8-bit luminance ``x`` with the 8-bit history ``prev`` (or
     None). Returns (output, new history = output, state). ``sigma``: the noise (estimated if None).
 
-    All 8-bit OpenCV calls (absdiff, a 256-entry gain LUT, two scaled multiplies): ~2 ms CPU per
-    1280x720 frame (``lvio bench enhance``, default_denoised); rounding adds < 0.3 levels RMS, far
-    below the >= ``min_noise`` it removes.
+    ``y_t = x_t -+ q[|x_t - y_{t-1}|]`` towards ``y_{t-1}`` (:func:`pull_lut`): absdiff, one 256-entry
+    table and four saturating min/max/add/subtract passes, all 8-bit OpenCV calls on two row bands in
+    parallel (:mod:`lvio.enhance.parallel`); one rounding (<= 0.5 levels) per step.
     """
     sigma = noise_sigma(x) if sigma is None else float(sigma)
     if prev is None or prev.shape != x.shape or prev.dtype != np.uint8 or cfg.weight >= 1.0 or sigma < cfg.min_noise:
         return x, x, DenoiseState(sigma, False)
-    diff = cv2.absdiff(x, prev)
-    lut = gain_lut(sigma, cfg)
-    gain = cv2.LUT(diff, lut)
-    out = cv2.add(cv2.multiply(x, gain, scale=1.0 / 255.0),
-                  cv2.multiply(prev, cv2.bitwise_not(gain), scale=1.0 / 255.0))  # 255 - gain
-    sub = diff[::4, ::4]  # every 16th pixel is plenty for a fraction
-    static = float(np.count_nonzero(lut[sub] < 255)) / sub.size
-    return out, out, DenoiseState(sigma, True, static)
+    h, w = x.shape[:2]
+    kappa = _kappa(sigma, cfg)
+    lut = (_D - np.round(kappa * _D)).astype(np.uint8)  # pull_lut
+    full = np.flatnonzero(np.round(255.0 * kappa) == 255.0)  # gain_lut == 255: from the newest frame
+    moving = int(full[0]) if full.size else 256
+    out = np.empty_like(x)
+    static: list[int] = []  # static-pixel counts of the row bands (every 4th row and column)
+
+    def band(r: slice) -> None:
+        xr, pr = x[r], prev[r]
+        diff = cv2.absdiff(xr, pr)
+        q = cv2.LUT(diff, lut)
+        # y = x - q where x > prev, x + q where x < prev: with a = x - q <= b = x + q (saturating),
+        # y = max(a, min(b, prev)) (x > prev: prev <= a; x < prev: b <= prev; x = prev: q = 0)
+        cv2.max(cv2.subtract(xr, q), cv2.min(cv2.add(xr, q), pr), dst=out[r])
+        static.append(int(np.count_nonzero(diff[(-r.start) % 4::4, ::4] < moving)))
+
+    run_rows(band, h, w)
+    n = ((h + 3) // 4) * ((w + 3) // 4)
+    return out, out, DenoiseState(sigma, True, float(sum(static)) / n)

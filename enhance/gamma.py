@@ -10,23 +10,31 @@
   ``g0 = 1`` is the published form; with a ``target`` brightness lvio sets ``g0 = log(target) / log(m)``
   so that the mean illumination maps to ``target`` (an exposure normalisation for very dark frames).
 
-Both operate on 8-bit luminance (see :mod:`lvio.enhance.color`); the per-pixel power is evaluated
-as ``exp(gamma * log(x))`` with a 256-entry log table and OpenCV's vectorised ``multiply``/``exp``.
+Both operate on 8-bit luminance (see :mod:`lvio.enhance.color`). Cost (1280x720 gray, 2 cores):
+the frame statistics (white point, noise) use every 4th row and column, the illumination map a
+160 px copy made by 2x2 halvings; the only full-resolution work is the per-pixel power
+``exp(gamma * log(x))``, evaluated as an interpolation between two 8-bit tone curves read with one
+16-bit table look-up (:func:`apply_log_curve`), on two row bands in parallel
+(:mod:`lvio.enhance.parallel`). Measured with ``lvio bench enhance`` (gamma_stage_ms): see
+:mod:`lvio.tools.bench_enhance`.
 """
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from lvio.enhance.color import Space, apply_on_luminance
+from lvio.enhance.parallel import run_rows, spawn
 
 _LEVELS = np.arange(256, dtype=np.float64) / 255.0
 # log(l / 255), floored at half a grey level: exact black joins the noise floor (a black frame
 # stays flat, it is not textured), and the curve has no infinite slope at 0.
 _LOG_TABLE = np.log(np.maximum(_LEVELS, 0.5 / 255.0)).astype(np.float32)
+_LITTLE_ENDIAN = sys.byteorder == "little"
 
 
 def agcwd_lut(lum: np.ndarray, alpha: float = 0.5) -> np.ndarray:
@@ -62,36 +70,72 @@ class GammaState:
     noise_capped: bool = False  # g0 was raised so the lifted noise stays within the budget
 
 
+def decimate(lum: np.ndarray, factor: int = 4, min_pixels: int = 65536) -> np.ndarray:
+    """Every ``factor``-th row and column (nearest neighbour) of an image larger than ``min_pixels``:
+    the shared sample for the frame statistics (white point, noise), whose i.i.d. noise it keeps."""
+    h, w = lum.shape[:2]
+    if h * w <= min_pixels:
+        return lum
+    return cv2.resize(lum, (max(3, w // factor), max(3, h // factor)), interpolation=cv2.INTER_NEAREST)
+
+
+def area_resize(img: np.ndarray, sw: int, sh: int) -> np.ndarray:
+    """INTER_AREA down-sampling of 8-bit ``img`` to (sw, sh), as float32 in [0, 1].
+
+    When the size ratio is a power of two (1280x720 -> 160x90): one 2x2 halving in 8 bit (OpenCV's
+    fast path, ~30 us; rounding bias 1/8 level) and float halvings after it, the one-step
+    INTER_AREA result (to that rounding) at a tenth of its cost. Otherwise one INTER_AREA step.
+    """
+    h, w = img.shape[:2]
+    f = w // sw if sw > 0 else 0
+    if f >= 2 and f & (f - 1) == 0 and w == f * sw and h == f * sh:
+        img = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA).astype(np.float32)
+        while img.shape[1] > sw:
+            img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        return img * np.float32(1 / 255)
+    return cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA).astype(np.float32) * np.float32(1 / 255)
+
+
 def illumination(
     lum: np.ndarray, width: int = 160, sigmas: tuple[float, ...] = (0.01, 0.04, 0.12)
 ) -> tuple[np.ndarray, np.ndarray]:
     """Low-resolution illumination map in [0, 1] (mean of Gaussian blurs of the down-sampled
     luminance) and the down-sampled luminance itself.
 
-    ``width``: pixels across the down-sampled copy (INTER_AREA); ``sigmas``: blur scales as fractions
-    of the image width (scale-free, so 1280x720 and 320x180 behave alike).
+    ``width``: pixels across the down-sampled copy (INTER_AREA, :func:`area_resize`); ``sigmas``: blur
+    scales as fractions of the image width (scale-free, so 1280x720 and 320x180 behave alike). The
+    blurs share one pyramid of 2x2 halvings (:func:`blur`).
     """
     h, w = lum.shape[:2]
     sw = max(1, min(w, int(width)))
     sh = max(1, int(round(h * sw / w)))
-    small = cv2.resize(lum, (sw, sh), interpolation=cv2.INTER_AREA).astype(np.float32) * np.float32(1 / 255)
-    acc = np.zeros_like(small)
+    small = area_resize(lum, sw, sh)
+    pyramid = [small]
+    acc = None
     for s in sigmas:
-        acc += blur(small, max(0.5, s * sw))
-    return acc / np.float32(len(sigmas)), small
+        b = blur(small, max(0.5, s * sw), pyramid=pyramid)
+        acc = b if acc is None else cv2.add(acc, b)
+    if acc is None:
+        return small.copy(), small
+    return (acc * np.float32(1.0 / len(sigmas)) if len(sigmas) > 1 else acc), small
 
 
-def blur(x: np.ndarray, sigma: float, min_sigma: float = 4.0) -> np.ndarray:
-    """Gaussian blur of a float image; a blur wider than ``min_sigma`` px runs on a copy shrunk so
-    that its sigma is ``min_sigma`` (INTER_AREA down, bilinear up): same result, far fewer taps."""
+def blur(x: np.ndarray, sigma: float, min_sigma: float = 4.0, pyramid: list[np.ndarray] | None = None) -> np.ndarray:
+    """Gaussian blur of a float image; a blur wider than ``min_sigma`` px runs on a copy shrunk by
+    2^k (2x2 INTER_AREA halvings, k the smallest with ``sigma / 2^k <= min_sigma``; bilinear back
+    up): the same result to within the box and bilinear kernels' extra width (<= 3 % of sigma),
+    at a small fraction of the taps. ``pyramid``: [x, x/2, ...] cache shared between calls."""
     h, w = x.shape[:2]
-    f = min(1.0, min_sigma / sigma)
-    sw, sh = max(2, int(round(w * f))), max(2, int(round(h * f)))
-    if f >= 1.0 or sw >= w:
-        return cv2.GaussianBlur(x, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
-    small = cv2.resize(x, (sw, sh), interpolation=cv2.INTER_AREA)
-    small = cv2.GaussianBlur(small, (0, 0), sigma * sw / w, borderType=cv2.BORDER_REFLECT)
-    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    levels = pyramid if pyramid is not None else [x]
+    k = 0
+    while sigma / 2**k > min_sigma and min(levels[k].shape[:2]) >= 4:
+        if len(levels) == k + 1:
+            lv = levels[k]
+            levels.append(cv2.resize(lv, (lv.shape[1] // 2, lv.shape[0] // 2), interpolation=cv2.INTER_AREA))
+        k += 1
+    src = levels[k]
+    out = cv2.GaussianBlur(src, (0, 0), sigma * src.shape[1] / w, borderType=cv2.BORDER_REFLECT)
+    return out if k == 0 else cv2.resize(out, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def exposure_exponent(small: np.ndarray, local: np.ndarray, target: float, g_init: float,
@@ -101,21 +145,27 @@ def exposure_exponent(small: np.ndarray, local: np.ndarray, target: float, g_ini
     ``small``: down-sampled luminance in [0, 1]; ``local``: the per-pixel modulation at the same size.
     """
     step = max(1, int(np.sqrt(small.size / 4096)))  # ~4k samples are plenty for a mean
-    logx = np.log(np.maximum(small[::step, ::step], 0.5 / 255.0)) * local[::step, ::step]
+    logx = (np.log(np.maximum(small[::step, ::step], 0.5 / 255.0)) * local[::step, ::step]).ravel()
+    n = float(logx.size)
     g0 = float(np.clip(g_init, lo, hi))
+    y = np.empty_like(logx)
     for _ in range(iters):
-        y = np.exp(g0 * logx)
-        f = float(y.mean()) - target
-        df = float((y * logx).mean())
+        np.exp(np.multiply(logx, np.float32(g0), out=y), out=y)
+        f = float(y.sum()) / n - target
+        df = float(np.dot(y, logx)) / n
         if abs(f) < 1e-4 or df >= -1e-9:
             break
-        g0 = float(np.clip(g0 - f / df, lo, hi))
+        g_new = float(np.clip(g0 - f / df, lo, hi))
+        if g_new == g0:  # pinned at a bound (e.g. min_g0 for a very dark frame): done
+            break
+        g0 = g_new
     return g0
 
 
 def gamma_map(
     illum: np.ndarray, base: float = 0.5, target: float | None = None, small: np.ndarray | None = None,
     max_g0: float = 1.0, min_g0: float = 0.15, mean: float | None = None,
+    on_local: Callable[[np.ndarray], None] | None = None,
 ) -> tuple[np.ndarray, GammaState]:
     """Per-pixel exponent from an illumination map: ``g0 * base^clip((m - I) / m, -1, 1)``, ``m = mean(I)``
     (or ``mean``, e.g. temporally smoothed).
@@ -123,10 +173,13 @@ def gamma_map(
     ``g0`` is 1 without a target; with one it is the exponent that maps the mean brightness of
     ``small`` (the down-sampled luminance; ``illum`` if not given) to ``target``
     (:func:`exposure_exponent`), clipped to [min_g0, max_g0] (max 1: never darken globally).
+    ``on_local(local)``: called with the modulation ``base^...`` before ``g0`` is solved for.
     """
     m = min(max(float(illum.mean() if mean is None else mean), 1.0 / 255.0), 1.0 - 1e-6)
-    rel = np.clip((np.float32(m) - illum) / np.float32(m), -1.0, 1.0)
-    local = np.power(np.float32(base), rel).astype(np.float32)
+    rel = np.clip((np.float32(m) - illum) * np.float32(1.0 / m), -1.0, 1.0)
+    local = np.exp(rel * np.float32(np.log(base)), dtype=np.float32)  # base^rel
+    if on_local is not None:
+        on_local(local)
     if target is None:
         g0 = 1.0
     else:
@@ -139,12 +192,13 @@ def gamma_map(
 def white_point(lum: np.ndarray, pct: float = 99.9, floor: int = 16) -> int:
     """Luminance level (8-bit) below which ``pct`` % of the pixels lie, at least ``floor``.
 
-    Counted on every 4th row and column (nearest-neighbour decimation): 1/16 of the pixels.
+    Counted on every 4th row and column (:func:`decimate`): 1/16 of the pixels.
     """
-    h, w = lum.shape[:2]
-    if h * w > 65536:
-        lum = cv2.resize(lum, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_NEAREST)
-    hist = cv2.calcHist([lum], [0], None, [256], [0, 256]).ravel()
+    return _white_point_of(decimate(lum), pct, floor)
+
+
+def _white_point_of(sample: np.ndarray, pct: float, floor: int = 16) -> int:
+    hist = cv2.calcHist([sample], [0], None, [256], [0, 256]).ravel()
     cdf = np.cumsum(hist) / max(hist.sum(), 1.0)
     return int(max(floor, min(255, int(np.searchsorted(cdf, pct / 100.0)))))
 
@@ -155,11 +209,14 @@ _IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 def noise_sigma(lum: np.ndarray) -> float:
     """Gaussian noise sigma (8-bit levels): Immerkaer, "Fast noise variance estimation", CVIU 64(2),
     1996: ``sigma = sqrt(pi/2) / 6 * mean |I * N|`` with the Laplacian-difference mask N. Run on
-    every 4th row and column (nearest decimation keeps i.i.d. noise unchanged)."""
-    h, w = lum.shape[:2]
-    if h * w > 65536:
-        lum = cv2.resize(lum, (max(3, w // 4), max(3, h // 4)), interpolation=cv2.INTER_NEAREST)
-    r = cv2.filter2D(lum.astype(np.float32), -1, _IMMERKAER)[1:-1, 1:-1]
+    every 4th row and column (:func:`decimate`: nearest decimation keeps i.i.d. noise unchanged)."""
+    return _noise_of(decimate(lum))
+
+
+def _noise_of(sample: np.ndarray) -> float:
+    if min(sample.shape[:2]) < 3:
+        return 0.0
+    r = cv2.filter2D(sample.astype(np.float32), -1, _IMMERKAER)[1:-1, 1:-1]
     return float(np.sqrt(np.pi / 2.0) / 6.0 * cv2.mean(np.abs(r))[0])
 
 
@@ -193,33 +250,67 @@ def gamma_lut(g: float, white: float = 255.0) -> np.ndarray:
     return cv2.convertScaleAbs(np.exp(np.float32(g) * log_table(white)), alpha=255.0)
 
 
-def apply_log_curve(lum: np.ndarray, curve: np.ndarray, local_small: np.ndarray, max_err: float = 0.5) -> np.ndarray:
+def _u8_curve(power: float, curve: np.ndarray) -> np.ndarray:
+    """256-entry uint8 ``255 exp(power * curve)`` (rounded)."""
+    return cv2.convertScaleAbs(np.exp(np.float32(power) * curve), alpha=255.0).ravel()
+
+
+def interp_weight(local_small: np.ndarray, w: int, h: int) -> tuple[float, float, np.ndarray | None]:
+    """(l_min, l_max, t): the per-pixel power's range and its 8-bit interpolation weight
+    ``t = 255 (l - l_min) / (l_max - l_min)`` up-sampled bilinearly to w x h (None: l constant)."""
+    l_lo, l_hi = float(local_small.min()), float(local_small.max())
+    if l_hi - l_lo <= 1e-6:
+        return l_lo, l_hi, None
+    t = cv2.convertScaleAbs(local_small - np.float32(l_lo), alpha=255.0 / (l_hi - l_lo))
+    return l_lo, l_hi, cv2.resize(t, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def apply_log_curve(lum: np.ndarray, curve: np.ndarray, local_small: np.ndarray, max_err: float = 1.0,
+                    weight: tuple[float, float, np.ndarray | None] | None = None) -> np.ndarray:
     """``255 exp(curve[x] * l(x, y))``: a global tone curve given as its log (256 entries, <= 0)
     raised to a smooth per-pixel power ``l`` up-sampled bilinearly from low resolution.
 
-    Fast path: interpolate linearly in ``l`` between the 8-bit LUTs of the extreme powers with an
-    up-sampled 8-bit weight (all 8-bit OpenCV calls); taken when the interpolation error bound
-    ``max_t 255 (dl t)^2 / 8 exp(l_min t)`` is below ``max_err`` grey levels. Otherwise exact:
-    one float LUT, multiply and ``cv2.exp``.
+    Fast path: interpolate linearly in ``l`` between the 8-bit curves of the extreme powers,
+    ``y = y_a[x] - (y_a[x] - y_b[x]) t(x, y)`` with an up-sampled 8-bit weight ``t``
+    (:func:`interp_weight`; ``weight``: already computed from ``local_small``); taken when the
+    interpolation error bound ``max_t 255 (dl t)^2 / 8 exp(l_min t)`` is below ``max_err`` grey
+    levels (the bound peaks at ``255 / (2 e^2) (dl / l_min)^2 = 17.3 (dl / l_min)^2``: with the
+    default ``base`` 0.9, ``l`` in [0.9, 1.11], it is <= 0.95, so the default always takes this
+    path; measured error vs exact <= 1 level incl. rounding). ``y_a`` and ``y_a - y_b`` come from
+    ONE gather (a 16-bit table holding both bytes, split by ``cv2.split`` into given arrays); the
+    split, scaled multiply and subtract run on two row bands in parallel
+    (:func:`lvio.enhance.parallel.run_rows`). Otherwise (a strong local term, e.g. ``base`` 0.5)
+    exact: a float table, multiply, ``cv2.exp`` -- 4-5x the cost (float temporaries; ~10 ms CPU
+    per 1280x720 frame measured here, mostly page faults of fresh 3.7 MB float arrays).
     """
     h, w = lum.shape[:2]
-    curve = curve.astype(np.float32)
-    l_lo, l_hi = float(local_small.min()), float(local_small.max())
+    curve = curve.astype(np.float32).ravel()
+    l_lo, l_hi, t = interp_weight(local_small, w, h) if weight is None else weight
     dl = l_hi - l_lo
-    if dl <= 1e-6:
-        return cv2.LUT(lum, cv2.convertScaleAbs(np.exp(np.float32(l_lo) * curve), alpha=255.0))
+    if t is None:
+        return cv2.LUT(lum, _u8_curve(l_lo, curve))
     bound = 255.0 * float(np.max((dl * curve) ** 2 / 8.0 * np.exp(l_lo * curve)))
     if bound <= max_err:
-        y_a = cv2.LUT(lum, cv2.convertScaleAbs(np.exp(np.float32(l_lo) * curve), alpha=255.0))  # brighter
-        y_b = cv2.LUT(lum, cv2.convertScaleAbs(np.exp(np.float32(l_hi) * curve), alpha=255.0))
-        w_small = cv2.convertScaleAbs(local_small - np.float32(l_lo), alpha=255.0 / dl)
-        wgt = cv2.resize(w_small, (w, h), interpolation=cv2.INTER_LINEAR)
-        return cv2.subtract(y_a, cv2.multiply(cv2.subtract(y_a, y_b), wgt, scale=1.0 / 255.0))
+        y_a, y_b = _u8_curve(l_lo, curve), _u8_curve(l_hi, curve)  # y_a >= y_b (curve <= 0)
+        packed = (y_a.astype(np.uint16) << 8) | (y_a - y_b)
+        out, d, y = np.empty((h, w), np.uint8), np.empty((h, w), np.uint8), np.empty((h, w), np.uint8)
+
+        def band(r: slice) -> None:
+            src = np.ascontiguousarray(lum[r])
+            if _LITTLE_ENDIAN:  # into given arrays: a returned tuple costs 15x the split itself
+                cv2.split(cv2.LUT(src, packed).view(np.uint8).reshape(src.shape[0], w, 2), [d[r], y[r]])
+            else:
+                cv2.LUT(src, y_a, dst=y[r])
+                cv2.LUT(src, y_a - y_b, dst=d[r])
+            cv2.subtract(y[r], cv2.multiply(d[r], t[r], scale=1.0 / 255.0), dst=out[r])
+
+        run_rows(band, h, w)
+        return out
     lmap = cv2.resize(local_small, (w, h), interpolation=cv2.INTER_LINEAR)
     return cv2.convertScaleAbs(cv2.exp(cv2.multiply(cv2.LUT(lum, curve), lmap)), alpha=255.0)
 
 
-def apply_gamma_map(lum: np.ndarray, g_small: np.ndarray, white: float = 255.0, max_err: float = 0.5) -> np.ndarray:
+def apply_gamma_map(lum: np.ndarray, g_small: np.ndarray, white: float = 255.0, max_err: float = 1.0) -> np.ndarray:
     """``255 min(1, x / white)^g`` with the exponent map ``g`` at low resolution (8-bit in/out)."""
     return apply_log_curve(lum, log_table(white), g_small, max_err)
 
@@ -240,8 +331,14 @@ def illumination_gamma_luma(
     global curve and of ``m`` (``Enhancer`` passes a moving average), so that a lamp entering the
     view eases the whole frame to its new tone curve instead of making it jump.
     """
-    white = 255.0 if white_pct is None else float(white_point(lum, white_pct))
+    def stats() -> tuple[float, float]:  # every 4th row and column: white point and noise
+        sample = decimate(lum)
+        noise = _noise_of(sample) if max_noise is not None and target is not None else 0.0
+        return (255.0 if white_pct is None else float(_white_point_of(sample, white_pct))), noise
+
+    job = spawn(stats)  # in parallel with the illumination map
     illum, small = illumination(lum, width, sigmas)
+    white, noise = job.result()
     mean_in = float(small.mean())  # input mean level, before the white stretch
     # m is smoothed in the frame's own units (before the white stretch, which changes per frame)
     m = None if smooth is None else float(smooth("mean", np.float64(illum.mean())))
@@ -250,10 +347,16 @@ def illumination_gamma_luma(
         illum = np.minimum(illum * k, np.float32(1.0))
         small = np.minimum(small * k, np.float32(1.0))
         m = None if m is None else min(1.0, m * float(k))
-    g, state = gamma_map(illum, base, target, small=small, min_g0=min_g0, mean=m)
+    h, w = lum.shape[:2]
+    prep: dict = {}
+
+    def start_weight(local: np.ndarray) -> None:  # up-sample the weight while g0 is solved for
+        prep["local"], prep["job"] = local, spawn(lambda: interp_weight(local, w, h))
+
+    g, state = gamma_map(illum, base, target, small=small, min_g0=min_g0, mean=m, on_local=start_weight)
     state.white = white
     if max_noise is not None and target is not None:
-        state.noise = noise_sigma(lum)
+        state.noise = noise
         g0 = noise_capped_g0(state.g0, mean_in, white, state.noise, max_noise)
         if g0 > state.g0:
             g = g * np.float32(g0 / state.g0)
@@ -262,7 +365,7 @@ def illumination_gamma_luma(
     curve = np.float32(state.g0) * log_table(white)
     if smooth is not None:
         curve = smooth("curve", curve)
-    return apply_log_curve(lum, curve, g / np.float32(state.g0)), state
+    return apply_log_curve(lum, curve, prep["local"], weight=prep["job"].result()), state
 
 
 def illumination_gamma(

@@ -34,6 +34,21 @@ Frame-to-frame consistency: :class:`Enhancer` smooths the global tone curve (in 
 and the mean illumination with an exponential moving average (``temporal``), so a lamp entering
 the view eases the frame to its new curve instead of making it jump.
 
+Cost (1280x720 gray, ``lvio bench enhance``, shared 2-core machine): one CLAHE pass is ~5.4 ms
+of CPU work (2.8 ms wall on two free cores, as the OpenCV CLAHE peer); the rest is kept small and
+on both cores: frame statistics on every 4th row and column, the illumination map from 2x2
+halvings, one 16-bit gather for both interpolation curves of the per-pixel gamma, row bands in a
+worker thread (:mod:`lvio.enhance.parallel`) for the 8-bit passes OpenCV runs on one thread, and a
+one-table temporal stage. Work with one OpenCV thread, measured 14:24 under load ~4 in one
+process with the previous implementation: default 10.6 ms vs 12.1 before, with the temporal stage
+12.2 vs 14.5 (OpenCV CLAHE 6.7 in that run). Wall time, same bench run, three runs at load 4.6-4.8:
+default 9.4-11.2 ms, 0.48-0.62x CLAHE's speed; with the temporal stage 11.0-12.8 ms, 0.40-0.54x;
+three more at load 1.5-2.0 (CLAHE 3.5-6.6 ms): default 7.5-11.1 ms (0.46-0.60x), with the temporal
+stage 8.7-12.8 ms (0.40-0.52x). Neither the 5 ms nor the 2x target was measured met; the worker
+thread only pays when a core is free (with the other core busy: gamma stage +0.6 ms, p10).
+LOL and back-lit frames take the same fast path as the bench frame (the interpolation error bound
+stays below 1 level for ``base`` 0.9; before, they fell to the float path at ~4x the cost).
+
 Methods (``METHODS``): ``raw``, ``he``, ``msr``, ``dehaze`` (inverted-image dark channel),
 ``agcwd`` (adaptive gamma alone, Huang 2013), ``gamma`` (the default's gamma stage alone, an
 ablation), ``clahe`` (alone), ``gamma_clahe`` (the default without its temporal stage, an
@@ -105,7 +120,7 @@ class EnhanceStats:
     """Health of one enhanced frame."""
 
     method: str
-    mean_in: float  # mean luminance 0..1
+    mean_in: float  # mean luminance 0..1 (every 8th row of a large frame)
     mean_out: float
     ms: float
     gamma: GammaState | None = None
@@ -172,6 +187,11 @@ METHODS: dict[str, tuple[LumaFn, str]] = {
 }
 
 
+def _mean(lum: np.ndarray) -> float:
+    """Mean level in [0, 1] (health data): over every 8th row of a large image."""
+    return cv2.mean(lum[::8] if lum.size > 65536 else lum)[0] / 255.0
+
+
 class Enhancer:
     """Enhance a stream of frames with one method; keeps the temporal state and the last stats."""
 
@@ -206,7 +226,7 @@ class Enhancer:
 
         def op(v: np.ndarray) -> np.ndarray:
             out = fn(v, self.cfg, self)
-            seen["in"], seen["out"] = cv2.mean(v)[0] / 255.0, cv2.mean(out)[0] / 255.0
+            seen["in"], seen["out"] = _mean(v), _mean(out)
             return out
 
         self.last_gamma, self.last_denoise = None, None

@@ -223,3 +223,42 @@ def test_default_on_one_frame_is_gamma_clahe_and_sequences_get_denoised():
     plain = [ref(f).astype(float) for f in frames]
     assert ref.stats.denoise is None
     assert np.std(outs[-1] - outs[-2]) < 0.8 * np.std(plain[-1] - plain[-2])  # less frame-to-frame noise
+
+
+def test_row_bands_match_one_band_and_denoise_is_the_exact_filter():
+    """The 2-band (threaded) fast paths (gamma interpolation, denoise) give the same bytes as one
+    band; the 8-bit recursive filter is the real-valued one to within its single rounding."""
+    from lvio.enhance.denoise import TemporalDenoiseConfig, temporal_denoise
+    from lvio.enhance.parallel import n_bands
+
+    rng = np.random.default_rng(11)
+    big = cv2.resize(lamp_scene(), (1280, 720), interpolation=cv2.INTER_LINEAR)  # >= 2^17 px: 2 bands
+    prev = np.clip(big.astype(int) + rng.normal(0, 20, big.shape), 0, 255).astype(np.uint8)
+    illum, small = G.illumination(big)
+    g, _ = G.gamma_map(illum, 0.9, 0.6, small=small)
+    cfg = TemporalDenoiseConfig()
+    n = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(max(n, 2))
+        assert n_bands(*big.shape) == 2
+        two = (G.apply_gamma_map(big, g, 200.0, max_err=2.0), temporal_denoise(big, prev, cfg, sigma=9.0))
+        cv2.setNumThreads(1)
+        assert n_bands(*big.shape) == 1
+        one = (G.apply_gamma_map(big, g, 200.0, max_err=2.0), temporal_denoise(big, prev, cfg, sigma=9.0))
+    finally:
+        cv2.setNumThreads(n)
+    assert np.array_equal(two[0], one[0]) and np.array_equal(two[1][0], one[1][0])
+    assert two[1][2] == one[1][2]  # same static fraction
+    x, p = big.astype(float), prev.astype(float)
+    ks = cfg.motion_k * 9.0
+    kappa = cfg.weight + (1 - cfg.weight) * np.clip((np.abs(x - p) - ks) / ks, 0, 1)
+    assert np.abs(two[1][0] - (p + kappa * (x - p))).max() <= 0.5 + 1e-9
+
+
+def test_area_resize_matches_one_step_inter_area():
+    img = cv2.resize(lamp_scene(), (1280, 720), interpolation=cv2.INTER_LINEAR)
+    for size in ((160, 90), (100, 60)):  # power-of-two ratio (halvings) and not (one step)
+        ref = cv2.resize(img, size, interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+        out = G.area_resize(img, *size)
+        assert out.shape == ref.shape and out.dtype == np.float32
+        assert np.abs(out - ref).max() <= 1.01 / 255.0 and abs(float(out.mean() - ref.mean())) < 0.3 / 255.0

@@ -4,9 +4,16 @@ The frame is synthesised (seeded): a textured roadway-like scene, dark (mean ~15
 and sensor noise. Each repetition times the default pipeline (``Enhancer()``, 2-D adaptive gamma +
 CLAHE; its temporal denoise skips this frame: noise ~6.7 < 8 levels), the default with the temporal
 stage forced on (``default_denoised``: the cost on a noisy dark stream), its gamma stage alone and a
-bare ``cv2.createCLAHE(2.0, (8, 8)).apply`` back to back, so all four see the same machine load; the ratio is reported via ``Measure.peer`` (> 1: faster than
-the peer; the target is default within 2x of CLAHE, i.e. ratio >= 0.5). ``*_cpu`` measures use
-process CPU time (all threads), which a loaded machine disturbs less than wall time.
+bare ``cv2.createCLAHE(2.0, (8, 8)).apply`` back to back, so all four see the same machine load; the
+ratio is reported via ``Measure.peer`` (> 1: faster than the peer; the target is default within 2x
+of CLAHE, i.e. ratio >= 0.5, and <= 5 ms). The default uses OpenCV's two threads and the enhancement
+worker thread (:mod:`lvio.enhance.parallel`), CLAHE OpenCV's two threads. ``*_cpu`` measures use
+process CPU time (all threads), which a loaded machine disturbs less than wall time; CPU time that
+the two cores spend waiting on each other counts in neither.
+
+Measured on the shared 2-core machine (numbers and load in :mod:`lvio.enhance.pipeline`): the
+default's CLAHE pass is the same work as the peer's and about half of the default's, so the
+absolute 5 ms can only hold when both cores are free.
 """
 
 from __future__ import annotations
