@@ -76,6 +76,8 @@ def test_degeneracy_is_scale_free_and_projects_out_weak_direction():
     # soft threshold: a direction just above the threshold gets (lambda - threshold), not lambda
     e = d1.eigenvectors[:, 1] / d1._D
     assert e @ info @ e == pytest.approx((400 / 0.05**2) * (d1.eigenvalues[1] - 0.01), rel=1e-6)   # n_eff = 400
+    soft = d1.information(400.0, 0.05, 500.0, soft=1.5)       # a wider soft band: lambda - 1.5 threshold
+    assert e @ soft @ e == pytest.approx((400 / 0.05**2) * max(d1.eigenvalues[1] - 0.015, 0.0), rel=1e-6, abs=1e-6)
 
 
 def test_range_image_nearest_point_wins():

@@ -55,17 +55,18 @@ class Degeneracy:
         return (Vg @ (Vg.T @ (D * dx))) / D
 
     def information(self, weight_sum: float, sigma: float, n_max: float,
-                    pure_translation: float = 0.0) -> np.ndarray:
+                    pure_translation: float = 0.0, soft: float = 1.0) -> np.ndarray:
         """Equation (5): 6x6 information [omega, v] with no certainty along degenerate directions and a
         soft threshold ``lambda - threshold`` on the others, so a direction just above the threshold
-        (weak, easily biased by a few wrong matches) is not handed over as certain.
+        (weak, easily biased by a few wrong matches) is not handed over as certain; ``soft`` scales
+        the subtracted threshold (``lambda - soft * threshold``, clipped at 0).
 
         ``pure_translation`` > 0: a degenerate direction whose translation part has at least this norm
         (of the unit 6-vector) also has its *pure* translation axis ``[0, t/|t|]`` projected out,
         ``I <- P I P`` with ``P = 1 - e e^T``: an eigenvector that mixes a little rotation into the
         along-roadway translation otherwise leaves information on that translation through the
         well-conditioned directions (the IMU pins the rotation, so it acts on the position)."""
-        lam = np.where(self.degenerate, 0.0, np.maximum(self.eigenvalues - self.threshold, 0.0))
+        lam = np.where(self.degenerate, 0.0, np.maximum(self.eigenvalues - soft * self.threshold, 0.0))
         D = np.diag(self._D)
         Hn = self.eigenvectors @ np.diag(lam) @ self.eigenvectors.T
         n_eff = min(float(weight_sum), float(n_max))

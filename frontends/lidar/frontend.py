@@ -187,7 +187,8 @@ class LidarFrontend:
             h.n_degenerate = d.n_degenerate
             h.degenerate_dirs = d.directions().tolist()
             sigma = max(cfg.point_sigma, m.residual_rms if np.isfinite(m.residual_rms) else 0.0)
-            info = d.information(m.weight_sum, sigma, cfg.info_max_points, cfg.degeneracy_pure_translation)
+            info = d.information(m.weight_sum, sigma, cfg.info_max_points, cfg.degeneracy_pure_translation,
+                                 cfg.degeneracy_soft)
         ok = len(m.correspondences) >= cfg.min_correspondences
         if not ok:
             h.status = "too few correspondences"
