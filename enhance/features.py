@@ -1,15 +1,26 @@
 """Point features for the enhancement benchmark, the same ones the visual front end uses.
 
 Choice (stated once, used everywhere; the visual front end uses :func:`corners`): Shi-Tomasi
-corners (``cv2.goodFeaturesToTrack``, the VINS / LVI-SAM detector) with a noise-adaptive floor
-(:func:`noise_floor_mask`): a corner's minimum eigenvalue must exceed ``noise_k`` times what pure
-sensor noise of the local level produces (its 99.9th percentile), so that on a dark, gain-lifted
-frame noise and noisy straight edges do not fill the corner budget (the relative ``quality``
-threshold alone cannot do this: it scales with the strongest corner, not with the noise).
-``noise_k`` 2.5, from the simulator's dark stretch (default enhancement, 60 frames): k = 1 / 1.5 /
-2 / 2.5 / 3 gives 500 / 385 / 260 / 182 / 131 corners per frame at 85.4 / 87.0 / 90.0 / 91.7 /
-92.6 % LK success; 2.5 keeps more verified tracks per frame (167) than a VINS front end asks for
-(150) with a margin over 90 %; on LOL the twin-match ordering of the methods is unchanged. Then
+corners (``cv2.goodFeaturesToTrack``, the VINS / LVI-SAM detector) on the Rec. 601 gray
+(:func:`gray_of`) with a noise-adaptive floor (:func:`noise_floor_mask`): a corner's minimum
+eigenvalue must exceed ``noise_k`` times what the sensor noise of the local level produces (its
+99.9th percentile), so that on a dark, gain-lifted frame noise and noisy straight edges do not fill
+the corner budget (the relative ``quality`` threshold alone cannot do this: it scales with the
+strongest corner, not with the noise). The floor is ``noise_k * c * s^2 * q_white``: s the local
+Immerkaer sigma, q_white the white-noise percentile, c (:func:`noise_correlation`) the image's own
+median corner response over that of white noise of the same s -- real (demosaiced, JPEG'd) noise
+is spatially correlated, the high-pass sigma misses its low-frequency part (c ~ 17 for demosaiced
+Bayer noise in gray) and without c the floor passed noise (500 corners/frame, the cap, on the
+simulator's Bayer frames). ``noise_k`` 2.5, simulator roadway (Bayer sensor, 640x360, default
+enhancement, 60 frames, dark / back-lit stretch): k = 1.5 / 2 / 2.5 / 3 / 4 gives 447 / 245 / 139
+/ 81 / 30 corners per frame at 84.8 / 85.9 / 85.9 / 86.4 / 89.4 % LK success (dark) and 499 / 425
+/ 327 / 259 / 172 at 87.4 / 89.2 / 90.4 / 91.6 / 93.2 % (back-lit); without c (k 2.5, V = max
+channel): 500 / 500 at 79.5 / 86.7 %. The dark stretch stays below 90 % at any k that keeps a VINS
+budget (150/frame): its failures are tracks of real structure (success is ~82 % for every corner
+strength, 2000 corners/frame, mostly on the near, bright, shot-noise-textured pillars), not noise
+corners; a mono (white-noise) render of the same frames gives 98.5 %. LOL (19 real pairs), k 2.5:
+the default keeps the most verified twin matches (2073 vs raw 1959, CLAHE 1969, AGCWD 1598).
+Cost at 1280x720 (CPU time, median of 30, load ~2): 21.2 ms vs 19.2 ms without c. Then
 
 - consecutive frames (:func:`track`): pyramidal Lucas-Kanade tracking (21x21 window, 3 levels) with
   a forward-backward check (1 px) and RANSAC fundamental-matrix verification (1 px, seeded) -- the
@@ -31,7 +42,7 @@ from typing import Literal
 
 import cv2
 import numpy as np
-from lvio.enhance.color import luminance
+from lvio.enhance.color import luminance, to_u8
 
 Verify = Literal["same_pose", "epipolar"]
 
@@ -42,8 +53,9 @@ class FeatureConfig:
     quality: float = 0.01  # Shi-Tomasi quality level (fraction of the strongest corner)
     min_distance: int = 8  # px between corners
     block_size: int = 3
-    noise_k: float | None = 2.5  # corner floor in units of the noise's 99.9th-percentile eigenvalue (null: off)
+    noise_k: float | None = 2.5  # corner floor in units of the (correlated) noise's 99.9th-pct eigenvalue (null: off)
     noise_tile: int = 32  # px, tiles of the local noise estimate
+    noise_corr_max: float = 25.0  # cap of the noise-correlation factor (above: the scene's texture, not noise)
     patch: int = 31  # ORB patch size (px); corners closer to the border are dropped
     ratio: float = 0.8  # Lowe ratio on Hamming distances
     max_hamming: int = 80  # of 256 bits
@@ -80,39 +92,95 @@ _IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 
 
 @lru_cache(maxsize=8)
+def _white_eigen(block_size: int, q: float, seed: int) -> tuple[float, float]:
+    z = np.random.default_rng(seed).standard_normal((512, 512)).astype(np.float32)
+    e = cv2.cornerMinEigenVal(z, int(block_size), ksize=3)[8:-8, 8:-8]
+    return float(np.percentile(e, q)), float(np.median(e))
+
+
 def noise_eigen_quantile(block_size: int, q: float = 99.9, seed: int = 0) -> float:
     """``q``-th percentile of ``cv2.cornerMinEigenVal`` (Sobel 3x3, float input) on unit-variance
     white Gaussian noise. Eigenvalues of the structure tensor are quadratic in the image, so for
     noise of sigma s the percentile is ``s^2`` times this (computed once, seeded: 512x512 samples)."""
-    z = np.random.default_rng(seed).standard_normal((512, 512)).astype(np.float32)
-    e = cv2.cornerMinEigenVal(z, int(block_size), ksize=3)[8:-8, 8:-8]
-    return float(np.percentile(e, q))
+    return _white_eigen(int(block_size), float(q), int(seed))[0]
+
+
+def noise_eigen_median(block_size: int, seed: int = 0) -> float:
+    """Median of ``cv2.cornerMinEigenVal`` on unit-variance white Gaussian noise (same sample)."""
+    return _white_eigen(int(block_size), 99.9, int(seed))[1]
+
+
+def _tile_median(a: np.ndarray, tile: int, step: int = 2) -> np.ndarray:
+    """Median per ``tile`` x ``tile`` block on every ``step``-th pixel (partial blocks at the border dropped)."""
+    h, w = a.shape
+    th, tw = h // tile, w // tile
+    b = a[: th * tile, : tw * tile].reshape(th, tile, tw, tile)[:, ::step, :, ::step].transpose(0, 2, 1, 3)
+    return np.median(b.reshape(th, tw, -1), axis=2)
+
+
+def _tile_noise(gray: np.ndarray, tile: int) -> tuple[np.ndarray, float, int]:
+    """(per-tile Immerkaer sigma, its image-wide floor, tile size used); see :func:`local_noise`."""
+    h, w = gray.shape
+    r = np.abs(cv2.filter2D(gray.astype(np.float32), -1, _IMMERKAER))
+    floor = 0.5 * np.sqrt(np.pi / 2.0) / 6.0 * float(cv2.mean(r[1:-1, 1:-1])[0])
+    t = max(4, min(int(tile), h, w))
+    sig = _tile_median(r, t) / (0.6745 * 6.0)
+    return sig, floor, t
 
 
 def local_noise(gray: np.ndarray, tile: int = 32) -> np.ndarray:
     """Per-pixel noise sigma (8-bit levels): Immerkaer's Laplacian-difference residual (CVIU 1996)
     per ``tile`` x ``tile`` block, robust to structure by its median (``sigma = median|r| /
     (0.6745 * 6)``, ``|N| = 6``) on every 2nd pixel, floored at half the image's mean-residual
-    estimate (a tile clipped at black has a zero median but still sparse noise), up-sampled bilinearly."""
+    estimate (a tile clipped at black has a zero median but still sparse noise), up-sampled bilinearly.
+    This is the sigma of the noise's *high-pass* part: exact for white noise, an under-estimate for
+    spatially correlated noise (see :func:`noise_correlation`)."""
     h, w = gray.shape
-    r = np.abs(cv2.filter2D(gray.astype(np.float32), -1, _IMMERKAER))
-    floor = 0.5 * np.sqrt(np.pi / 2.0) / 6.0 * float(cv2.mean(r[1:-1, 1:-1])[0])
-    t = max(4, min(int(tile), h, w))
-    th, tw = h // t, w // t
-    blocks = r[: th * t : 2, : tw * t : 2].reshape(th, t // 2, tw, t // 2).transpose(0, 2, 1, 3)
-    sig = np.median(blocks.reshape(th, tw, -1), axis=2) / (0.6745 * 6.0)
+    sig, floor, _ = _tile_noise(gray, tile)
     sig = np.maximum(sig, floor).astype(np.float32)
     return cv2.resize(sig, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
+def noise_correlation(eig: np.ndarray, sig: np.ndarray, floor: float, tile: int, block_size: int,
+                      cap: float = 25.0) -> float:
+    """How much more corner response the image's noise gives than white noise of the same
+    Immerkaer sigma (in [1, ``cap``]; 1 for white noise).
+
+    The median of ``cornerMinEigenVal`` over a tile is set by the noise (flat and edge pixels have a
+    noise-sized minimum eigenvalue; corners are sparse), for any noise correlation, whereas the
+    Immerkaer (high-pass) sigma misses the low-frequency part of correlated noise. So per tile
+    ``median(eig) / sigma^2`` over the same ratio for white noise, and the median of that over the
+    tiles with a resolved sigma (textured tiles are outvoted; every 4th pixel: the median over
+    the tiles averages the sampling noise). Measured on 512x512 noise, sigma 8
+    (floor / true 99.9th percentile with this factor, median-based): white 1.0x (factor 1.0),
+    Gaussian-blurred 0.5 / 0.7 / 1.0 px 1.1 / 1.0 / 0.8x (factors 2.9 / 18 / 102), Bayer-mosaic
+    noise demosaiced (``cv2.cvtColor``) G 1.0x (20), V = max channel 0.7x (4.7), JPEG q80 1.1x (6.0):
+    the 99.9th / 50th percentile ratio of the response varies 4.9-7.7 with the correlation, the
+    Immerkaer estimate alone misses by up to 150x. Measured on data: simulator (Bayer) 7.5-11.5,
+    LOL 1.2-1.7 (its normal-light images 1.9-3.7), EuRoC 3.2-3.5. ``cap`` (25, just above demosaiced
+    noise): a smooth random texture (noise blurred by 2 px, no sensor noise) is indistinguishable
+    from strongly correlated noise by these statistics (c > 1000); sensor noise is correlated over
+    the demosaicing / JPEG kernel only, so a larger factor is the scene's texture, not noise."""
+    ok = sig > floor
+    if not ok.any():
+        return 1.0
+    em = _tile_median(eig, tile, 4)
+    ratio = em[ok] / np.square(sig[ok])
+    return min(max(1.0, float(np.median(ratio)) / noise_eigen_median(block_size)), float(cap))
+
+
 def noise_floor_mask(gray: np.ndarray, cfg: FeatureConfig) -> np.ndarray | None:
     """uint8 mask of pixels whose Shi-Tomasi response beats the local noise floor
-    ``noise_k * s^2 * noise_eigen_quantile`` (None when ``noise_k`` is off)."""
+    ``noise_k * c * s^2 * noise_eigen_quantile`` (s: :func:`local_noise`, c:
+    :func:`noise_correlation`; None when ``noise_k`` is off)."""
     if not cfg.noise_k:
         return None
+    h, w = gray.shape
     eig = cv2.cornerMinEigenVal(gray.astype(np.float32), cfg.block_size, ksize=3)
-    s = local_noise(gray, cfg.noise_tile)
-    thr = cv2.multiply(cv2.multiply(s, s), float(cfg.noise_k * noise_eigen_quantile(cfg.block_size)))
+    sig, floor, t = _tile_noise(gray, cfg.noise_tile)
+    c = noise_correlation(eig, sig, floor, t, cfg.block_size, cfg.noise_corr_max)
+    s = cv2.resize(np.maximum(sig, floor).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    thr = cv2.multiply(cv2.multiply(s, s), float(cfg.noise_k * c * noise_eigen_quantile(cfg.block_size)))
     return (eig > thr).astype(np.uint8)
 
 
@@ -125,10 +193,21 @@ def corners(gray: np.ndarray, cfg: FeatureConfig | None = None) -> np.ndarray:
     return np.zeros((0, 1, 2), np.float32) if pts is None else pts
 
 
+def gray_of(img: np.ndarray) -> np.ndarray:
+    """8-bit gray image for the detector and tracker: a BGR image's Rec. 601 luma
+    (``cv2.COLOR_BGR2GRAY``, what a camera driver's mono8 gives), a gray one as is. Not V = max
+    channel: on demosaiced frames the max picks up every channel's (chroma) noise -- sim back-lit
+    stretch, default: 86.9 -> 91.1 % LK success (dark 86.1 -> 86.3 %), see the module docstring."""
+    a = np.asarray(img)
+    if a.ndim == 3 and a.shape[2] == 3:
+        return cv2.cvtColor(to_u8(a)[0], cv2.COLOR_BGR2GRAY)
+    return luminance(a)
+
+
 def detect(img: np.ndarray, cfg: FeatureConfig | None = None) -> Features:
-    """Shi-Tomasi corners (noise floor) + upright ORB descriptors on the (luminance of the) image."""
+    """Shi-Tomasi corners (noise floor) + upright ORB descriptors on the image's gray (:func:`gray_of`)."""
     cfg = cfg or FeatureConfig()
-    gray = luminance(img)
+    gray = gray_of(img)
     pts = corners(gray, cfg)
     if pts is None or len(pts) == 0:
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8))
@@ -173,7 +252,7 @@ def track(img_a: np.ndarray, img_b: np.ndarray, cfg: FeatureConfig | None = None
     """Consecutive frames: corners of ``img_a`` tracked into ``img_b`` with pyramidal Lucas-Kanade
     (forward-backward check ``fb_px``), then RANSAC fundamental-matrix inliers (the VINS front end)."""
     cfg = cfg or FeatureConfig()
-    ga, gb = luminance(img_a), luminance(img_b)
+    ga, gb = gray_of(img_a), gray_of(img_b)
     p0 = corners(ga, cfg)
     if len(p0) == 0:
         return MatchStats(0, 0, 0, 0)

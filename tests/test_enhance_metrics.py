@@ -162,3 +162,49 @@ def test_sequence_results_do_not_depend_on_threads_or_repetition():
         cv2.setNumThreads(n)
     assert first == single == key(evaluate_sequence(frames, ["raw", "default"]))
     assert first["default"][0] > 0
+
+
+def test_noise_floor_holds_for_spatially_correlated_noise():
+    """Bayer-mosaic noise, demosaiced (as a colour camera's): the Immerkaer sigma sees only its
+    high-pass part, so the white-noise floor lets the noise fill the corner budget; the floor with
+    the measured correlation factor rejects it and keeps a checkerboard's corners."""
+    from lvio.enhance.features import (
+        _tile_noise,
+        corners,
+        local_noise,
+        noise_correlation,
+        noise_eigen_quantile,
+    )
+
+    rng = np.random.default_rng(7)
+
+    def bayer(base):  # noise once per photosite, then bilinear demosaicing, then Rec. 601 gray
+        m = np.clip(np.round(base + rng.normal(0, 8, base.shape)), 0, 255).astype(np.uint8)
+        return cv2.cvtColor(cv2.cvtColor(m, cv2.COLOR_BayerBG2BGR), cv2.COLOR_BGR2GRAY)
+
+    def white_floor(gray, k=2.5):  # the floor without the correlation factor
+        s = local_noise(gray)
+        return (cv2.cornerMinEigenVal(gray.astype(np.float32), 3, ksize=3) > k * s * s * noise_eigen_quantile(3))
+
+    def on_node(pts):
+        return np.hypot(*(((pts.reshape(-1, 2) + 0.5) % 20.0 + 10.0) % 20.0 - 10.0).T) <= 3.0
+
+    cfg = FeatureConfig()
+    noise = bayer(np.full((240, 320), 60.0))
+    sig, floor, t = _tile_noise(noise, cfg.noise_tile)
+    assert noise_correlation(cv2.cornerMinEigenVal(noise.astype(np.float32), 3, ksize=3), sig, floor, t, 3) > 5.0
+    assert white_floor(noise).mean() > 0.05  # the white-noise floor: >5 % of pure-noise pixels pass
+    assert len(cv2.goodFeaturesToTrack(noise, 500, 0.01, 8, blockSize=3,
+                                       mask=white_floor(noise).astype(np.uint8))) == 500
+    assert len(corners(noise, cfg)) <= 3
+    yy, xx = np.mgrid[0:240, 0:320]
+    board = bayer(np.where(((yy // 20) + (xx // 20)) % 2 == 0, 40, 110).astype(np.float32))
+    pts = corners(board, cfg)
+    assert len(pts) >= 120 and on_node(pts).mean() >= 0.9  # 11 x 15 interior nodes
+    white = cv2.goodFeaturesToTrack(board, 500, 0.01, 8, blockSize=3, mask=white_floor(board).astype(np.uint8))
+    assert on_node(white).mean() < 0.6  # the white-noise floor mixes in noise corners
+    # a smooth random texture without sensor noise looks like strongly correlated noise: capped
+    tex = _texture()
+    sig, floor, t = _tile_noise(tex, cfg.noise_tile)
+    c = noise_correlation(cv2.cornerMinEigenVal(tex.astype(np.float32), 3, ksize=3), sig, floor, t, 3)
+    assert c == cfg.noise_corr_max and len(corners(tex, cfg)) > 200
