@@ -93,9 +93,10 @@ class LidarConfig:
     degeneracy_pure_translation: float = 0.7  # > 0: also zero the pure translation axis of a degenerate
                                            # direction whose translation part is >= this (degeneracy.py;
                                            # sim smooth stretch along-track -0.78 -> -0.50 m)
-    degeneracy_soft: float = 1.5           # information kept per direction: lambda - soft * threshold (the
-                                           # weak directions next to a degenerate stretch are biased; sim
-                                           # roadway ATE seed 0 / 1: 0.248 / 0.147 m at 1.0, 0.203 / 0.123 at 1.5)
+    degeneracy_soft: float = 1.0           # information kept per direction: lambda - soft * threshold. Sim
+                                           # roadway ATE seeds 0-3: 1.0: 0.248 / 0.147 / 0.420 / 0.338 m (mean
+                                           # 0.288); 1.5: 0.203 / 0.123 / 0.732 / 0.642; 2.0: 0.184 / 0.420 /
+                                           # 1.181 / 0.407 (the first two seeds alone had favoured 1.5)
     point_sigma: float = 0.05              # m, residual noise used for the information matrix
     info_max_points: float = 500.0         # cap on the effective point count in the information
                                            # (points are not independent; avoids fake certainty)
