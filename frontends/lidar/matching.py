@@ -106,37 +106,37 @@ def _line_rows(p, q, u, x0, cfg) -> Correspondences:
     return Correspondences(p[g], n[g], d[g], s[g], np.zeros(int(g.sum()), np.int8))
 
 
+def _class_rows(feats: np.ndarray, T: np.ndarray, tree, map_pts: np.ndarray, pre_fit, knn_fit, rows, cfg) -> Correspondences:
+    """One feature class against its map: ``pre_fit`` = (a, b, ok) fitted around each map point ("map"), or
+    None to fit each query's k nearest map points with ``knn_fit(nb) -> (a, b, ok)`` ("knn")."""
+    q = rigid(T, feats)
+    if pre_fit is not None:
+        a, b, good = pre_fit
+        dist, i = tree.query(q, k=1, distance_upper_bound=cfg.max_neighbour_dist)
+        ok = np.isfinite(dist)
+        ok[ok] = good[i[ok]]
+        j = i[ok]
+        return rows(feats[ok], q[ok], a[j], b[j], cfg)
+    nb, ok = _knn(tree, map_pts, q, cfg.knn, cfg.max_neighbour_dist)
+    a, b, good = knn_fit(nb)
+    return rows(feats[ok][good], q[ok][good], a[good], b[good], cfg)
+
+
 def associate(edges: np.ndarray, planes: np.ndarray, T: np.ndarray, lmap: LocalMap, cfg) -> Correspondences:
     """Correspondences of body-frame feature points at pose ``T`` against the local map.
 
     ``cfg.association == "knn"``: LOAM, fit a plane/line to each query's k nearest map points;
     ``"map"``: use the plane/line pre-fitted (same tests) around the query's nearest map point."""
     parts = []
-    pre = cfg.association == "map" and lmap.fits is not None
+    fits = lmap.fits if cfg.association == "map" else None
     if len(planes) and lmap.plane_tree is not None and len(lmap.planes) >= cfg.knn:
-        q = rigid(T, planes)
-        if pre:
-            dist, i = lmap.plane_tree.query(q, k=1, distance_upper_bound=cfg.max_neighbour_dist)
-            ok = np.isfinite(dist)
-            ok[ok] = lmap.fits.plane_ok[i[ok]]
-            j = i[ok]
-            parts.append(_plane_rows(planes[ok], q[ok], lmap.fits.plane_n[j], lmap.fits.plane_d[j], cfg))
-        else:
-            nb, ok = _knn(lmap.plane_tree, lmap.planes, q, cfg.knn, cfg.max_neighbour_dist)
-            n, d, flat = plane_fits(nb, cfg.plane_max_dist)
-            parts.append(_plane_rows(planes[ok][flat], q[ok][flat], n[flat], d[flat], cfg))
+        parts.append(_class_rows(planes, T, lmap.plane_tree, lmap.planes,
+                                 (fits.plane_n, fits.plane_d, fits.plane_ok) if fits is not None else None,
+                                 lambda nb: plane_fits(nb, cfg.plane_max_dist), _plane_rows, cfg))
     if len(edges) and lmap.edge_tree is not None and len(lmap.edges) >= cfg.knn:
-        q = rigid(T, edges)
-        if pre:
-            dist, i = lmap.edge_tree.query(q, k=1, distance_upper_bound=cfg.max_neighbour_dist)
-            ok = np.isfinite(dist)
-            ok[ok] = lmap.fits.line_ok[i[ok]]
-            j = i[ok]
-            parts.append(_line_rows(edges[ok], q[ok], lmap.fits.line_u[j], lmap.fits.line_x0[j], cfg))
-        else:
-            nb, ok = _knn(lmap.edge_tree, lmap.edges, q, cfg.knn, cfg.max_neighbour_dist)
-            u, x0, line = line_fits(nb, cfg.edge_eig_ratio)
-            parts.append(_line_rows(edges[ok][line], q[ok][line], u[line], x0[line], cfg))
+        parts.append(_class_rows(edges, T, lmap.edge_tree, lmap.edges,
+                                 (fits.line_u, fits.line_x0, fits.line_ok) if fits is not None else None,
+                                 lambda nb: line_fits(nb, cfg.edge_eig_ratio), _line_rows, cfg))
     return Correspondences.concat(parts) if parts else Correspondences()
 
 
