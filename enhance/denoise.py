@@ -35,10 +35,11 @@ from lvio.enhance.parallel import run_rows
 
 @dataclass
 class TemporalDenoiseConfig:
-    """``weight``: newest frame's weight where static (1: off); ``motion_k``: a change beyond this
-    many noise sigmas counts as motion; ``min_noise``: 8-bit levels below which the stage is skipped."""
+    """``weight``: newest frame's weight where static (1: off; 0.4 measured in :mod:`lvio.enhance.pipeline`);
+    ``motion_k``: a change beyond this many noise sigmas counts as motion; ``min_noise``: 8-bit levels
+    below which the stage is skipped."""
 
-    weight: float = 0.5
+    weight: float = 0.4
     motion_k: float = 3.0
     min_noise: float = 8.0
 

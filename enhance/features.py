@@ -11,25 +11,39 @@ Immerkaer sigma, q_white the white-noise percentile, c (:func:`noise_correlation
 median corner response over that of white noise of the same s -- real (demosaiced, JPEG'd) noise
 is spatially correlated, the high-pass sigma misses its low-frequency part (c ~ 17 for demosaiced
 Bayer noise in gray) and without c the floor passed noise (500 corners/frame, the cap, on the
-simulator's Bayer frames). ``noise_k`` 2.5, simulator roadway (Bayer sensor, 640x360, default
-enhancement, 60 frames, dark / back-lit stretch): k = 1.5 / 2 / 2.5 / 3 / 4 gives 447 / 245 / 139
-/ 81 / 30 corners per frame at 84.8 / 85.9 / 85.9 / 86.4 / 89.4 % LK success (dark) and 499 / 425
-/ 327 / 259 / 172 at 87.4 / 89.2 / 90.4 / 91.6 / 93.2 % (back-lit); without c (k 2.5, V = max
-channel): 500 / 500 at 79.5 / 86.7 %. The dark stretch stays below 90 % at any k that keeps a VINS
-budget (150/frame): its failures are tracks of real structure (success is ~82 % for every corner
-strength, 2000 corners/frame, mostly on the near, bright, shot-noise-textured pillars), not noise
-corners; a mono (white-noise) render of the same frames gives 98.5 %. LOL (19 real pairs), k 2.5:
-the default keeps the most verified twin matches (2073 vs raw 1959, CLAHE 1969, AGCWD 1598).
-Cost at 1280x720 (CPU time, median of 30, load ~2): 21.2 ms vs 19.2 ms without c. Then
+simulator's Bayer frames). ``noise_k`` 2.5, simulator roadway (Bayer sensor, 640x360, then default
+enhancement, 60 frames, 21x21 LK, dark / back-lit stretch): k = 1.5 / 2 / 2.5 / 3 / 4 gave 447 / 245 /
+139 / 81 / 30 corners per frame at 84.8 / 85.9 / 85.9 / 86.4 / 89.4 % LK success (dark) and 499 / 425 /
+327 / 259 / 172 at 87.4 / 89.2 / 90.4 / 91.6 / 93.2 % (back-lit); without c (k 2.5, V = max channel):
+500 / 500 at 79.5 / 86.7 %. Cost at 1280x720 (CPU time, median of 30, load ~2): 21.2 ms vs 19.2 ms
+without c. Then
 
-- consecutive frames (:func:`track`): pyramidal Lucas-Kanade tracking (21x21 window, 3 levels) with
-  a forward-backward check (1 px) and RANSAC fundamental-matrix verification (1 px, seeded) -- the
-  VINS-Mono front end;
+- consecutive frames (:func:`track`): pyramidal Lucas-Kanade tracking (41x41 window, 3 levels,
+  OpenCV's termination: 30 iterations or 0.01 px) with a forward-backward check (1 px) and RANSAC
+  fundamental-matrix verification (1 px, seeded) -- the VINS-Mono front end with a larger window;
 - a low-light image against its normal-light twin (:func:`pair_stats` with ``same_pose``): LK
   assumes brightness constancy, which such a pair breaks by construction, so the corners are
   described with upright ORB descriptors (rBRIEF, 256 bit, ``cv2.ORB.compute``), matched by Hamming
   distance with Lowe's ratio test and a mutual-nearest check (``cv2.batchDistance``), and a match is
   verified when it lands within ``same_pose_px`` (3 px) of where it started.
+
+The LK window (41, not VINS's 21): demosaiced (Bayer) sensor noise is spatially correlated, so a
+21x21 window averages few independent noise samples and LK's solution wanders (a mono render of the
+same simulator frames, white noise, tracked at 98.5 %). Measured on every sequence and every
+method (60 frames each; the verification thresholds fixed at 1 px), window 21 / 27 / 31 / 35 / 41:
+simulator dark stretch, then-default enhancement 85.9 / 87.9 / 88.6 / 89.4 / 90.5 %, raw 84.1 ->
+92.1 %, AGCWD 60.8 -> 74.7 %; back-lit 90.4 / 92.3 / 92.8 / 93.4 / 93.9 %, raw 87.0 -> 89.8 %, CLAHE
+90.6 -> 93.7 %; from 21 to 41 success rises for every method that keeps more than a few corners
+(CLAHE alone, 8 per frame in the dark, stays at 47-49 %; HE and MSR keep 1 per frame there, 0 %);
+EuRoC (plain, derived dark, derived back-lit) stays at 97.5-100 % for every window (HE, the
+lowest, 97.6 -> 99.5 % derived dark). Window 51 adds about one point more (dark 89.7 -> 90.7 % with
+the global-gamma default at denoise weight 0.5) at 1.4x the LK cost; 4 or 2 pyramid levels and
+tighter termination (40 iterations / 0.001 px) changed nothing (+-0.5 points); a Gaussian pre-blur
+of the tracker's images (sigma 1 / 1.5 px, windows 21-31; raw, dehaze, AGCWD, gamma on the dark
+stretch) lowered success by 2-6 points: low-passed noise still moves with the noise. Cost per frame pair at 640x360 (one
+thread, CPU, load ~2, ~290-370 points): forward + backward LK 11.7-12.2 ms at 21x21, 20.7-23.8 ms
+at 41x41 (31x31 costs the same as 41x41 here), detection 7-8 ms; a front end tracking 150 points
+pays about half that.
 
 Match success (the seed paper's measure) = verified matches / points extracted in the first image.
 """
@@ -60,8 +74,10 @@ class FeatureConfig:
     ratio: float = 0.8  # Lowe ratio on Hamming distances
     max_hamming: int = 80  # of 256 bits
     ransac_px: float = 1.0
-    lk_window: int = 21  # px, pyramidal Lucas-Kanade window
+    lk_window: int = 41  # px, pyramidal Lucas-Kanade window (see the module docstring)
     lk_levels: int = 3
+    lk_iters: int = 30  # LK termination: at most this many iterations per pyramid level ...
+    lk_eps: float = 0.01  # ... or an update below this many px
     fb_px: float = 1.0  # forward-backward tracking error limit
     same_pose_px: float = 3.0
     seed: int = 0
@@ -256,9 +272,10 @@ def track(img_a: np.ndarray, img_b: np.ndarray, cfg: FeatureConfig | None = None
     p0 = corners(ga, cfg)
     if len(p0) == 0:
         return MatchStats(0, 0, 0, 0)
-    win = (cfg.lk_window, cfg.lk_window)
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(ga, gb, p0, None, winSize=win, maxLevel=cfg.lk_levels)
-    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gb, ga, p1, None, winSize=win, maxLevel=cfg.lk_levels)
+    lk = {"winSize": (cfg.lk_window, cfg.lk_window), "maxLevel": cfg.lk_levels,
+          "criteria": (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(cfg.lk_iters), float(cfg.lk_eps))}
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(ga, gb, p0, None, **lk)
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gb, ga, p1, None, **lk)
     fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= cfg.fb_px)
     a = Features(p0.reshape(-1, 2)[ok], np.zeros((int(ok.sum()), 0), np.uint8))

@@ -11,11 +11,14 @@
   so that the mean illumination maps to ``target`` (an exposure normalisation for very dark frames).
 
 Both operate on 8-bit luminance (see :mod:`lvio.enhance.color`). Cost (1280x720 gray, 2 cores):
-the frame statistics (white point, noise) use every 4th row and column, the illumination map a
-160 px copy made by 2x2 halvings; the only full-resolution work is the per-pixel power
-``exp(gamma * log(x))``, evaluated as an interpolation between two 8-bit tone curves read with one
-16-bit table look-up (:func:`apply_log_curve`), on two row bands in parallel
-(:mod:`lvio.enhance.parallel`). Measured with ``lvio bench enhance`` (gamma_stage_ms): see
+the frame statistics (white point, noise) use every 4th row and column, the exposure solve a
+1024-bin histogram of a 160 px copy made by 2x2 halvings (the illumination map's blurs only run
+when there is a per-pixel term, ``base`` < 1). The full-resolution work is one table look-up for a
+global curve (``base`` 1, lvio's default: :func:`lut_rows`), or for the per-pixel power
+``exp(gamma * log(x))`` an interpolation between two 8-bit tone curves read with one 16-bit table
+look-up and a weight up-sampled band by band (:func:`apply_log_curve`, :func:`upsample_rows`),
+both on two row bands in parallel (:mod:`lvio.enhance.parallel`). Measured with
+``lvio bench enhance`` (gamma_stage_ms; default_local_ms with the per-pixel term): see
 :mod:`lvio.tools.bench_enhance`.
 """
 
@@ -96,6 +99,12 @@ def area_resize(img: np.ndarray, sw: int, sh: int) -> np.ndarray:
     return cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA).astype(np.float32) * np.float32(1 / 255)
 
 
+def _small_size(lum: np.ndarray, width: int) -> tuple[int, int]:
+    h, w = lum.shape[:2]
+    sw = max(1, min(w, int(width)))
+    return sw, max(1, int(round(h * sw / w)))
+
+
 def illumination(
     lum: np.ndarray, width: int = 160, sigmas: tuple[float, ...] = (0.01, 0.04, 0.12)
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -106,10 +115,8 @@ def illumination(
     scales as fractions of the image width (scale-free, so 1280x720 and 320x180 behave alike). The
     blurs share one pyramid of 2x2 halvings (:func:`blur`).
     """
-    h, w = lum.shape[:2]
-    sw = max(1, min(w, int(width)))
-    sh = max(1, int(round(h * sw / w)))
-    small = area_resize(lum, sw, sh)
+    small = area_resize(lum, *_small_size(lum, width))
+    sw = small.shape[1]
     pyramid = [small]
     acc = None
     for s in sigmas:
@@ -138,24 +145,33 @@ def blur(x: np.ndarray, sigma: float, min_sigma: float = 4.0, pyramid: list[np.n
     return out if k == 0 else cv2.resize(out, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-def exposure_exponent(small: np.ndarray, local: np.ndarray, target: float, g_init: float,
-                      lo: float = 0.15, hi: float = 1.0, iters: int = 6) -> float:
+def exposure_exponent(small: np.ndarray, local: np.ndarray | None, target: float, g_init: float,
+                      lo: float = 0.15, hi: float = 1.0, iters: int = 8, bins: int = 1024) -> float:
     """Global exponent ``g0`` with ``mean(small^(g0 * local)) = target`` (Newton on the low-res copy).
 
-    ``small``: down-sampled luminance in [0, 1]; ``local``: the per-pixel modulation at the same size.
+    ``small``: down-sampled luminance in [0, 1]; ``local``: the per-pixel modulation at the same size
+    (None: 1). The mean runs over a ``bins``-bin histogram of ``local * log(small)`` (bins <= 0.007
+    wide in log: a term is off by at most 0.35 %, second order ~2e-6 for samples spread over a bin;
+    tested against the pixel mean to 2e-3), so each Newton step is <= 1024 terms, not one per pixel.
     """
-    step = max(1, int(np.sqrt(small.size / 4096)))  # ~4k samples are plenty for a mean
-    logx = (np.log(np.maximum(small[::step, ::step], 0.5 / 255.0)) * local[::step, ::step]).ravel()
-    n = float(logx.size)
-    g0 = float(np.clip(g_init, lo, hi))
-    y = np.empty_like(logx)
+    lx = cv2.log(np.maximum(np.ascontiguousarray(small, np.float32), np.float32(0.5 / 255.0)))
+    if local is not None:
+        lx = cv2.multiply(lx, local)
+    floor = float(np.log(0.5 / 255.0)) * (1.0 if local is None else max(1.0, float(local.max())))
+    edges = (floor - 1e-3, 1e-6)
+    hist = cv2.calcHist([lx], [0], None, [bins], edges).ravel().astype(np.float64)
+    step = (edges[1] - edges[0]) / bins
+    c = edges[0] + step * (np.arange(bins) + 0.5)
+    keep = hist > 0
+    w, c = hist[keep] / max(float(hist.sum()), 1.0), c[keep]
+    g0 = min(max(float(g_init), lo), hi)
     for _ in range(iters):
-        np.exp(np.multiply(logx, np.float32(g0), out=y), out=y)
-        f = float(y.sum()) / n - target
-        df = float(np.dot(y, logx)) / n
+        y = w * np.exp(g0 * c)
+        f = float(y.sum()) - target
+        df = float(np.dot(y, c))
         if abs(f) < 1e-4 or df >= -1e-9:
             break
-        g_new = float(np.clip(g0 - f / df, lo, hi))
+        g_new = min(max(g0 - f / df, lo), hi)
         if g_new == g0:  # pinned at a bound (e.g. min_g0 for a very dark frame): done
             break
         g0 = g_new
@@ -176,16 +192,20 @@ def gamma_map(
     ``on_local(local)``: called with the modulation ``base^...`` before ``g0`` is solved for.
     """
     m = min(max(float(illum.mean() if mean is None else mean), 1.0 / 255.0), 1.0 - 1e-6)
-    rel = np.clip((np.float32(m) - illum) * np.float32(1.0 / m), -1.0, 1.0)
-    local = np.exp(rel * np.float32(np.log(base)), dtype=np.float32)  # base^rel
+    flat = base == 1.0  # global gamma: no per-pixel term
+    if flat:
+        local = np.ones_like(illum, dtype=np.float32)
+    else:
+        rel = np.minimum(np.maximum((np.float32(m) - illum) * np.float32(1.0 / m), -1.0), 1.0)
+        local = np.exp(rel * np.float32(np.log(base)), dtype=np.float32)  # base^rel
     if on_local is not None:
         on_local(local)
     if target is None:
         g0 = 1.0
     else:
         src = illum if small is None else small
-        g0 = exposure_exponent(src, local, target, np.log(target) / np.log(m), min_g0, max_g0)
-    g = (np.float32(g0) * local).astype(np.float32)
+        g0 = exposure_exponent(src, None if flat else local, target, np.log(target) / np.log(m), min_g0, max_g0)
+    g = local * np.float32(g0)
     return g, GammaState(m, g0, float(g.min()), float(g.max()))
 
 
@@ -255,14 +275,39 @@ def _u8_curve(power: float, curve: np.ndarray) -> np.ndarray:
     return cv2.convertScaleAbs(np.exp(np.float32(power) * curve), alpha=255.0).ravel()
 
 
-def interp_weight(local_small: np.ndarray, w: int, h: int) -> tuple[float, float, np.ndarray | None]:
+def weight_small(local_small: np.ndarray) -> tuple[float, float, np.ndarray | None]:
     """(l_min, l_max, t): the per-pixel power's range and its 8-bit interpolation weight
-    ``t = 255 (l - l_min) / (l_max - l_min)`` up-sampled bilinearly to w x h (None: l constant)."""
+    ``t = 255 (l - l_min) / (l_max - l_min)`` at the low resolution of ``local_small`` (None: l constant)."""
     l_lo, l_hi = float(local_small.min()), float(local_small.max())
     if l_hi - l_lo <= 1e-6:
         return l_lo, l_hi, None
-    t = cv2.convertScaleAbs(local_small - np.float32(l_lo), alpha=255.0 / (l_hi - l_lo))
-    return l_lo, l_hi, cv2.resize(t, (w, h), interpolation=cv2.INTER_LINEAR)
+    return l_lo, l_hi, cv2.convertScaleAbs(local_small - np.float32(l_lo), alpha=255.0 / (l_hi - l_lo))
+
+
+def upsample_rows(small: np.ndarray, w: int, h: int, rows: slice) -> np.ndarray:
+    """Rows ``rows`` of ``cv2.resize(small, (w, h), INTER_LINEAR)``, computed from the few low-res rows
+    they need (one row of margin each side, cropped: the same bytes) when w x h is an integer multiple
+    of ``small``'s size; otherwise the whole resize, sliced."""
+    sh, sw = small.shape[:2]
+    fy, fx = h // sh, w // sw
+    if fy * sh != h or fx * sw != w or fy < 1:
+        return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)[rows]
+    s0 = max(0, rows.start // fy - 1)
+    s1 = min(sh, -(-rows.stop // fy) + 1)
+    part = cv2.resize(small[s0:s1], (w, (s1 - s0) * fy), interpolation=cv2.INTER_LINEAR)
+    return part[rows.start - s0 * fy: rows.stop - s0 * fy]
+
+
+def lut_rows(lum: np.ndarray, lut: np.ndarray) -> np.ndarray:
+    """``cv2.LUT(lum, lut)`` on two row bands in parallel (:func:`lvio.enhance.parallel.run_rows`)."""
+    h, w = lum.shape[:2]
+    out = np.empty_like(lum)
+
+    def band(r: slice) -> None:
+        cv2.LUT(lum[r], lut, dst=out[r])
+
+    run_rows(band, h, w)
+    return out
 
 
 def apply_log_curve(lum: np.ndarray, curve: np.ndarray, local_small: np.ndarray, max_err: float = 1.0,
@@ -272,11 +317,12 @@ def apply_log_curve(lum: np.ndarray, curve: np.ndarray, local_small: np.ndarray,
 
     Fast path: interpolate linearly in ``l`` between the 8-bit curves of the extreme powers,
     ``y = y_a[x] - (y_a[x] - y_b[x]) t(x, y)`` with an up-sampled 8-bit weight ``t``
-    (:func:`interp_weight`; ``weight``: already computed from ``local_small``); taken when the
+    (:func:`weight_small`, up-sampled band by band, :func:`upsample_rows`; ``weight``: already
+    computed from ``local_small``); taken when the
     interpolation error bound ``max_t 255 (dl t)^2 / 8 exp(l_min t)`` is below ``max_err`` grey
-    levels (the bound peaks at ``255 / (2 e^2) (dl / l_min)^2 = 17.3 (dl / l_min)^2``: with the
-    default ``base`` 0.9, ``l`` in [0.9, 1.11], it is <= 0.95, so the default always takes this
-    path; measured error vs exact <= 1 level incl. rounding). ``y_a`` and ``y_a - y_b`` come from
+    levels (the bound peaks at ``255 / (2 e^2) (dl / l_min)^2 = 17.3 (dl / l_min)^2``: with
+    ``base`` 0.9 (the ``gamma2d`` method), ``l`` in [0.9, 1.11], it is <= 0.95, so that always takes
+    this path; measured error vs exact <= 1 level incl. rounding). ``y_a`` and ``y_a - y_b`` come from
     ONE gather (a 16-bit table holding both bytes, split by ``cv2.split`` into given arrays); the
     split, scaled multiply and subtract run on two row bands in parallel
     (:func:`lvio.enhance.parallel.run_rows`). Otherwise (a strong local term, e.g. ``base`` 0.5)
@@ -285,15 +331,18 @@ def apply_log_curve(lum: np.ndarray, curve: np.ndarray, local_small: np.ndarray,
     """
     h, w = lum.shape[:2]
     curve = curve.astype(np.float32).ravel()
-    l_lo, l_hi, t = interp_weight(local_small, w, h) if weight is None else weight
+    l_lo, l_hi, t = weight_small(local_small) if weight is None else weight
     dl = l_hi - l_lo
-    if t is None:
-        return cv2.LUT(lum, _u8_curve(l_lo, curve))
+    if t is None:  # one global curve: a table look-up on two row bands (cv2.LUT runs on one thread)
+        return lut_rows(lum, _u8_curve(l_lo, curve))
     bound = 255.0 * float(np.max((dl * curve) ** 2 / 8.0 * np.exp(l_lo * curve)))
     if bound <= max_err:
         y_a, y_b = _u8_curve(l_lo, curve), _u8_curve(l_hi, curve)  # y_a >= y_b (curve <= 0)
         packed = (y_a.astype(np.uint16) << 8) | (y_a - y_b)
         out, d, y = np.empty((h, w), np.uint8), np.empty((h, w), np.uint8), np.empty((h, w), np.uint8)
+        if t.shape[:2] != (h, w) and (h % t.shape[0] or w % t.shape[1]):  # no integer ratio: all at once
+            t = cv2.resize(t, (w, h), interpolation=cv2.INTER_LINEAR)
+        full = t.shape[:2] == (h, w)  # else t is the low-res weight, up-sampled band by band
 
         def band(r: slice) -> None:
             src = np.ascontiguousarray(lum[r])
@@ -302,7 +351,8 @@ def apply_log_curve(lum: np.ndarray, curve: np.ndarray, local_small: np.ndarray,
             else:
                 cv2.LUT(src, y_a, dst=y[r])
                 cv2.LUT(src, y_a - y_b, dst=d[r])
-            cv2.subtract(y[r], cv2.multiply(d[r], t[r], scale=1.0 / 255.0), dst=out[r])
+            tr = t[r] if full else upsample_rows(t, w, h, r)
+            cv2.subtract(y[r], cv2.multiply(d[r], tr, dst=d[r], scale=1.0 / 255.0), dst=out[r])
 
         run_rows(band, h, w)
         return out
@@ -337,7 +387,11 @@ def illumination_gamma_luma(
         return (255.0 if white_pct is None else float(_white_point_of(sample, white_pct))), noise
 
     job = spawn(stats)  # in parallel with the illumination map
-    illum, small = illumination(lum, width, sigmas)
+    if base == 1.0:  # global gamma: the map is not needed, only the down-sampled copy (exposure)
+        small = area_resize(lum, *_small_size(lum, width))
+        illum = small
+    else:
+        illum, small = illumination(lum, width, sigmas)
     white, noise = job.result()
     mean_in = float(small.mean())  # input mean level, before the white stretch
     # m is smoothed in the frame's own units (before the white stretch, which changes per frame)
@@ -347,11 +401,10 @@ def illumination_gamma_luma(
         illum = np.minimum(illum * k, np.float32(1.0))
         small = np.minimum(small * k, np.float32(1.0))
         m = None if m is None else min(1.0, m * float(k))
-    h, w = lum.shape[:2]
     prep: dict = {}
 
-    def start_weight(local: np.ndarray) -> None:  # up-sample the weight while g0 is solved for
-        prep["local"], prep["job"] = local, spawn(lambda: interp_weight(local, w, h))
+    def start_weight(local: np.ndarray) -> None:  # the low-res weight; up-sampled band by band
+        prep["local"], prep["weight"] = local, weight_small(local)
 
     g, state = gamma_map(illum, base, target, small=small, min_g0=min_g0, mean=m, on_local=start_weight)
     state.white = white
@@ -365,7 +418,7 @@ def illumination_gamma_luma(
     curve = np.float32(state.g0) * log_table(white)
     if smooth is not None:
         curve = smooth("curve", curve)
-    return apply_log_curve(lum, curve, prep["local"], weight=prep["job"].result()), state
+    return apply_log_curve(lum, curve, prep["local"], weight=prep["weight"]), state
 
 
 def illumination_gamma(

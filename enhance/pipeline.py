@@ -5,53 +5,51 @@ The default (``"default"``) is the seed paper's chain, adaptive gamma followed b
 
 1. white point: the 99.9th luminance percentile is stretched to full scale (a no-op when a lamp is
    in view, so lamps are never clipped by the stretch);
-2. illumination-adaptive 2-D gamma (:mod:`lvio.enhance.gamma`) with an exposure target: the global
-   exponent ``g0`` makes the mean brightness ``gamma.target`` (0.6) and each pixel's exponent is
-   modulated by ``base^((m - I)/m)`` (base 0.9), lifting dark regions more than lamp-lit ones;
-   a gamma never clips, so back-lit regions are compressed, not blown out;
+2. frame-adaptive gamma (:mod:`lvio.enhance.gamma`) with an exposure target: the global exponent
+   ``g0`` makes the mean brightness ``gamma.target`` (0.6); a gamma never clips, so back-lit regions
+   are compressed, not blown out. The per-pixel (illumination-adaptive) term of the 2-D gamma,
+   ``g0 * base^((m - I)/m)``, is off in the default (``gamma.base`` 1): CLAHE's tiles already adapt
+   locally, and the term lowered every LOL measure, cost time and gave fewer verified tracks per
+   frame on the simulator (below); it stays available as ``gamma.base`` < 1 and as the ``gamma2d``
+   method;
 3. noise budget: the input noise is estimated (Immerkaer 1996) and ``g0`` raised until the noise
    lifted by the curve's slope at the mean level stays below ``gamma.max_noise`` (16 levels), so a
    noise-dominated frame is not amplified into fake corners (LOL's real low-light pairs lift 12-20
    levels of budget without reaching it; the simulator's dark stretch, sigma ~3.4, is capped);
 4. CLAHE on the luminance (clip 1.0, 4x4 tiles) for local contrast;
 5. temporal denoise (sequences only, :mod:`lvio.enhance.denoise`): a motion-adaptive recursive
-   filter on the enhanced luminance (static weight 0.5, motion beyond 3 sigma), skipped when the
-   frame's noise is below 8 levels; a single image (LOL) is unaffected. Sim dark stretch, plain
-   Shi-Tomasi: LK success 70.8 -> 84.9 % (every spatial filter tried lowered it, 40-71 %); with
-   the front end's noise-floor detector (:mod:`lvio.enhance.features`) 91.7 % at 182 corners/frame
-   against 88.2 % at 73 without this stage (``gamma_clahe``).
+   filter on the enhanced luminance (static weight 0.4, motion beyond 3 sigma), skipped when the
+   frame's noise is below 8 levels; a single image (LOL) is unaffected.
 
 Colour images: CIELAB L only (a, b kept), so chroma noise and colour casts of the dark image are not
 amplified. Chosen from measurements on the 19 LOL pairs (PSNR/SSIM/Delta-E, verified twin matches)
-and on the simulator's dark / back-lit frames (LK tracking success), see the enhance-bench report:
-the white-point stretch (+1.5 dB), Lab instead of HSV-V (+3 dB, SSIM +0.3), a mild local term
-(base 0.9: -0.4 dB on LOL's evenly lit scenes, kept for back-lit frames), CLAHE clip 1.0 / 4x4
-(clip 2 / 8x8 costs 0.7 dB and twin matches), no post-gamma blur (it raises LOL SSIM 0.60 -> 0.75
-but lowers LK tracking success on the simulator's frames), the noise budget (sim dark stretch LK
-success 54 -> 71 %, LOL unchanged for budgets 12-25).
+and on the simulator's dark / back-lit frames (LK tracking success, :mod:`lvio.enhance.features`,
+41x41 window), see the enhance-bench report: the white-point stretch (+1.5 dB), Lab instead of HSV-V
+(+3 dB, SSIM +0.3), CLAHE clip 1.0 / 4x4 (clip 2 / 8x8 costs 0.7 dB and twin matches), no post-gamma
+blur (it raises LOL SSIM 0.60 -> 0.75 but lowers LK tracking success on the simulator's frames), the
+noise budget (sim dark stretch LK success 54 -> 71 %, LOL unchanged for budgets 12-25). Per-pixel
+term (``base`` 0.9, the previous default) vs none (1), same code, 16:17-16:32, load 2-7: LOL
+19.61 vs 20.00 dB, SSIM 0.596 vs 0.644, Delta-E 9.95 vs 9.70, verified twin matches 2058 vs 2164;
+simulator dark / back-lit stretch LK success (41x41, denoise weight 0.4) 90.9 / 94.0 % at 189 / 328
+corners per frame (172 / 308 verified tracks) vs 90.6 / 93.1 % at 235 / 359 (213 / 334 verified);
+EuRoC 100 % either way; 1.5 ms more CPU per
+1280x720 frame (``default_local_ms`` in ``lvio bench enhance``). Denoise weight 0.4 (was 0.5):
+dark stretch 89.7 -> 90.6 % LK success at 176 -> 235 corners per frame (back-lit unaffected: its
+noise is below 8 levels; 0.3: 90.5 % at 333); every spatial filter tried lowered it.
 
 Frame-to-frame consistency: :class:`Enhancer` smooths the global tone curve (in the log domain)
 and the mean illumination with an exponential moving average (``temporal``), so a lamp entering
 the view eases the frame to its new curve instead of making it jump.
 
-Cost (1280x720 gray, ``lvio bench enhance``, shared 2-core machine): one CLAHE pass is ~5.4 ms
-of CPU work (2.8 ms wall on two free cores, as the OpenCV CLAHE peer); the rest is kept small and
-on both cores: frame statistics on every 4th row and column, the illumination map from 2x2
-halvings, one 16-bit gather for both interpolation curves of the per-pixel gamma, row bands in a
-worker thread (:mod:`lvio.enhance.parallel`) for the 8-bit passes OpenCV runs on one thread, and a
-one-table temporal stage. Work with one OpenCV thread, measured 14:24 under load ~4 in one
-process with the previous implementation: default 10.6 ms vs 12.1 before, with the temporal stage
-12.2 vs 14.5 (OpenCV CLAHE 6.7 in that run). Wall time, same bench run, three runs at load 4.6-4.8:
-default 9.4-11.2 ms, 0.48-0.62x CLAHE's speed; with the temporal stage 11.0-12.8 ms, 0.40-0.54x;
-three more at load 1.5-2.0 (CLAHE 3.5-6.6 ms): default 7.5-11.1 ms (0.46-0.60x), with the temporal
-stage 8.7-12.8 ms (0.40-0.52x). Neither the 5 ms nor the 2x target was measured met; the worker
-thread only pays when a core is free (with the other core busy: gamma stage +0.6 ms, p10).
-LOL and back-lit frames take the same fast path as the bench frame (the interpolation error bound
-stays below 1 level for ``base`` 0.9; before, they fell to the float path at ~4x the cost).
+Cost (1280x720 gray, ``lvio bench enhance``, shared 2-core machine): the default is the frame
+statistics (every 4th row and column: white point, noise; a 160 px copy by 2x2 halvings for the
+exposure, solved on a 1024-bin histogram), one tone-curve look-up on two row bands
+(:mod:`lvio.enhance.parallel`), OpenCV's CLAHE, and the temporal stage's noise check. CLAHE is ~5.5
+ms of CPU work, ~75 % of the default. BENCH_NUMBERS
 
 Methods (``METHODS``): ``raw``, ``he``, ``msr``, ``dehaze`` (inverted-image dark channel),
-``agcwd`` (adaptive gamma alone, Huang 2013), ``gamma`` (the default's gamma stage alone, an
-ablation), ``clahe`` (alone), ``gamma_clahe`` (the default without its temporal stage, an
+``agcwd`` (adaptive gamma alone, Huang 2013), ``gamma2d`` (the illumination-adaptive 2-D gamma
+alone, ``gamma.local_base``), ``gamma`` (the default's gamma stage alone, an ablation), ``clahe`` (alone), ``gamma_clahe`` (the default without its temporal stage, an
 ablation: the paper's "gamma + CLAHE"), ``default``.
 """
 
@@ -74,13 +72,16 @@ from lvio.errors import ConfigError
 
 @dataclass
 class GammaConfig:
-    """Illumination-adaptive gamma. ``target``: mean output brightness (0..1) the global exponent is
-    solved for (null: the published form, no exposure term); ``base``: 0.5 in the published form
-    (smaller = stronger local effect, 1 = global gamma only); ``width``: px across the down-sampled
-    illumination copy; ``sigmas``: blur scales as fractions of the image width."""
+    """Adaptive gamma. ``target``: mean output brightness (0..1) the global exponent is solved for
+    (null: the published form, no exposure term); ``base``: strength of the per-pixel
+    (illumination-adaptive) term in the default chain -- 1: none, one frame-adaptive tone curve (the
+    default, see the module docstring), 0.9: mild, 0.5: the published form; ``local_base``: the same
+    for the ``gamma2d`` method (the illumination-adaptive 2-D gamma alone); ``width``: px across the
+    down-sampled illumination copy; ``sigmas``: blur scales as fractions of the image width."""
 
     target: float | None = 0.6
-    base: float = 0.9
+    base: float = 1.0
+    local_base: float = 0.9
     width: int = 160
     sigmas: list[float] = field(default_factory=lambda: [0.01, 0.04, 0.12])
     white_pct: float | None = 99.9  # stretch this luminance percentile to full scale first (null: off)
@@ -150,14 +151,18 @@ def _agcwd(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
     return cv2.LUT(v, agcwd_lut(v, cfg.agcwd_alpha))
 
 
-def _gamma(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+def _gamma(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer, base: float | None = None) -> np.ndarray:
     g = cfg.gamma
-    out, st.last_gamma = illumination_gamma_luma(v, g.base, g.target, g.width, tuple(g.sigmas), g.white_pct,
-                                                 st.smooth, g.min_g0, g.max_noise)
+    out, st.last_gamma = illumination_gamma_luma(v, g.base if base is None else base, g.target, g.width,
+                                                 tuple(g.sigmas), g.white_pct, st.smooth, g.min_g0, g.max_noise)
     if cfg.denoise_sigma > 0:
         k = max(3, 2 * int(np.ceil(2.0 * cfg.denoise_sigma)) - 1)  # 3x3 up to sigma 1, 5x5 to 1.5, ...
         out = cv2.GaussianBlur(out, (k, k), cfg.denoise_sigma)
     return out
+
+
+def _gamma2d(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
+    return _gamma(v, cfg, st, cfg.gamma.local_base)
 
 
 def _clahe(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
@@ -180,10 +185,11 @@ METHODS: dict[str, tuple[LumaFn, str]] = {
     "msr": (_msr, "multi-scale Retinex (Jobson 1997)"),
     "dehaze": (_dehaze, "dark-channel dehaze of the inverted image (Dong 2011)"),
     "agcwd": (_agcwd, "adaptive gamma alone: weighting distribution (Huang 2013)"),
-    "gamma": (_gamma, "the default's 2-D adaptive gamma stage alone (ablation)"),
+    "gamma2d": (_gamma2d, "illumination-adaptive 2-D gamma alone (per-pixel exponent, gamma.local_base)"),
+    "gamma": (_gamma, "the default's adaptive gamma stage alone (ablation)"),
     "clahe": (_clahe, "CLAHE alone"),
-    "gamma_clahe": (_gamma_clahe, "2-D adaptive gamma + CLAHE, no temporal stage (ablation)"),
-    "default": (_default, "2-D adaptive gamma + CLAHE + temporal denoise (lvio default)"),
+    "gamma_clahe": (_gamma_clahe, "adaptive gamma + CLAHE, no temporal stage (ablation)"),
+    "default": (_default, "adaptive gamma + CLAHE + temporal denoise (lvio default)"),
 }
 
 

@@ -262,3 +262,42 @@ def test_area_resize_matches_one_step_inter_area():
         out = G.area_resize(img, *size)
         assert out.shape == ref.shape and out.dtype == np.float32
         assert np.abs(out - ref).max() <= 1.01 / 255.0 and abs(float(out.mean() - ref.mean())) < 0.3 / 255.0
+
+
+def test_upsample_rows_are_the_rows_of_one_resize():
+    """Band-wise up-sampling of the 2-D gamma's weight gives the bytes of one full cv2.resize."""
+    rng = np.random.default_rng(3)
+    for w, h, sw in ((1280, 720, 160), (640, 360, 160), (752, 480, 160), (600, 400, 160)):
+        small = cv2.GaussianBlur(rng.integers(0, 256, (round(h * sw / w), sw)).astype(np.uint8), (0, 0), 2.0)
+        ref = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+        for a, b in ((0, h // 2), (h // 2, h), (0, h), (7, h // 3 + 5)):
+            assert np.array_equal(G.upsample_rows(small, w, h, slice(a, b)), ref[a:b]), (w, h, a, b)
+
+
+def test_exposure_exponent_from_histogram_matches_the_pixel_mean():
+    rng = np.random.default_rng(4)
+    small = np.clip(rng.gamma(2.0, 0.07, (90, 160)), 0, 1).astype(np.float32)  # dark (mean ~0.14), skewed
+    local = np.exp(rng.normal(0, 0.03, small.shape)).astype(np.float32)
+    for loc in (None, local):
+        g0 = G.exposure_exponent(small, loc, 0.6, 0.5)
+        lx = np.log(np.maximum(small, 0.5 / 255.0)) * (1.0 if loc is None else loc)
+        assert 0.15 < g0 < 1.0 and abs(float(np.mean(np.exp(g0 * lx))) - 0.6) < 2e-3
+
+
+def test_global_gamma_is_one_table_on_two_bands():
+    """base 1 (no per-pixel term): one tone curve, the same bytes on two bands as cv2.LUT on one."""
+    big = cv2.resize(lamp_scene(), (1280, 720), interpolation=cv2.INTER_LINEAR)
+    out, st = G.illumination_gamma_luma(big, base=1.0, target=0.6, white_pct=99.9)
+    assert st.gamma_min == st.gamma_max == pytest.approx(st.g0, rel=1e-6)
+    lut = G.gamma_lut(st.g0, st.white)
+    assert np.abs(out.astype(int) - cv2.LUT(big, lut)).max() <= 1  # the curve is rounded once either way
+    assert np.array_equal(G.lut_rows(big, lut), cv2.LUT(big, lut))
+
+
+def test_default_gamma_is_frame_global_and_gamma2d_is_per_pixel():
+    img = lamp_scene()
+    glob, local = Enhancer(), Enhancer(method="gamma2d")
+    glob(img), local(img)
+    g, loc = glob.stats.gamma, local.stats.gamma
+    assert g.gamma_min == pytest.approx(g.gamma_max, rel=1e-6) == pytest.approx(g.g0, rel=1e-6)
+    assert loc.gamma_min < loc.g0 < loc.gamma_max  # darker surroundings get a smaller exponent (more lift)

@@ -208,3 +208,29 @@ def test_noise_floor_holds_for_spatially_correlated_noise():
     sig, floor, t = _tile_noise(tex, cfg.noise_tile)
     c = noise_correlation(cv2.cornerMinEigenVal(tex.astype(np.float32), 3, ksize=3), sig, floor, t, 3)
     assert c == cfg.noise_corr_max and len(corners(tex, cfg)) > 200
+
+
+def test_default_lk_window_tracks_correlated_noise_better_than_vins_21():
+    """Spatially correlated (blurred) noise makes a 21x21 LK window wander; the default 41x41 window
+    averages it out (same corners, same 1 px forward-backward and RANSAC checks)."""
+    from lvio.enhance.features import track
+
+    rng = np.random.default_rng(5)
+    tex = cv2.normalize(cv2.GaussianBlur(rng.standard_normal((300, 400)).astype(np.float32), (0, 0), 3.0),
+                        None, 40, 215, cv2.NORM_MINMAX)
+
+    def frame(dx: float, seed: int) -> np.ndarray:
+        t = cv2.warpAffine(tex, np.float32([[1, 0, dx], [0, 1, 1.7]]), (400, 300), flags=cv2.INTER_CUBIC,
+                           borderMode=cv2.BORDER_REFLECT)
+        noise = cv2.GaussianBlur(np.random.default_rng(seed).standard_normal(t.shape).astype(np.float32), (0, 0), 1.0)
+        return np.clip(t + 45.0 * noise, 0, 255).astype(np.uint8)
+
+    pairs = [(frame(0.0, 2 * k), frame(2.3 + 0.4 * k, 2 * k + 1)) for k in range(4)]
+
+    def success(cfg: FeatureConfig) -> float:
+        stats = [track(a, b, cfg) for a, b in pairs]
+        return sum(s.verified for s in stats) / sum(s.extracted for s in stats)
+
+    assert FeatureConfig().lk_window == 41
+    s21, s41 = success(FeatureConfig(lk_window=21)), success(FeatureConfig())
+    assert s41 > 0.95 and s41 > s21 + 0.08, (s21, s41)

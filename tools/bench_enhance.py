@@ -1,19 +1,20 @@
 """Benchmark ``enhance``: ms per 1280x720 gray frame, lvio's default vs plain OpenCV CLAHE.
 
 The frame is synthesised (seeded): a textured roadway-like scene, dark (mean ~15/255) with a lamp
-and sensor noise. Each repetition times the default pipeline (``Enhancer()``, 2-D adaptive gamma +
+and sensor noise. Each repetition times the default pipeline (``Enhancer()``: frame-adaptive gamma +
 CLAHE; its temporal denoise skips this frame: noise ~6.7 < 8 levels), the default with the temporal
-stage forced on (``default_denoised``: the cost on a noisy dark stream), its gamma stage alone and a
-bare ``cv2.createCLAHE(2.0, (8, 8)).apply`` back to back, so all four see the same machine load; the
-ratio is reported via ``Measure.peer`` (> 1: faster than the peer; the target is default within 2x
-of CLAHE, i.e. ratio >= 0.5, and <= 5 ms). The default uses OpenCV's two threads and the enhancement
-worker thread (:mod:`lvio.enhance.parallel`), CLAHE OpenCV's two threads. ``*_cpu`` measures use
-process CPU time (all threads), which a loaded machine disturbs less than wall time; CPU time that
-the two cores spend waiting on each other counts in neither.
+stage forced on (``default_denoised``: the cost on a noisy dark stream), its gamma stage alone, the
+default with the per-pixel (illumination-adaptive) gamma term switched on (``default_local``:
+``gamma.base`` = ``gamma.local_base``, 0.9) and a bare ``cv2.createCLAHE(2.0, (8, 8)).apply`` back to
+back, so all five see the same machine load; the ratio is reported via ``Measure.peer`` (> 1: faster
+than the peer; the target is default within 2x of CLAHE, i.e. ratio >= 0.5, and <= 5 ms). The
+default uses OpenCV's two threads and the enhancement worker thread (:mod:`lvio.enhance.parallel`),
+CLAHE OpenCV's two threads. ``*_cpu`` measures use process CPU time (all threads), which a loaded
+machine disturbs less than wall time; CPU time that the two cores spend waiting on each other
+counts in neither.
 
 Measured on the shared 2-core machine (numbers and load in :mod:`lvio.enhance.pipeline`): the
-default's CLAHE pass is the same work as the peer's and about half of the default's, so the
-absolute 5 ms can only hold when both cores are free.
+default's own CLAHE pass is the same work as the peer's and ~75 % of the default's CPU time.
 """
 
 from __future__ import annotations
@@ -44,9 +45,12 @@ def run(ctx: BenchContext) -> list[Measure]:
     forced = EnhanceConfig()
     forced.denoise.min_noise = 0.0
     den = Enhancer(forced)
+    local = EnhanceConfig()
+    local.gamma.base = local.gamma.local_base  # the per-pixel (illumination-adaptive) term switched on
+    loc = Enhancer(local)
     cl = cv2.createCLAHE(2.0, (8, 8))
     fns = {"default": lambda: enh(img), "default_denoised": lambda: den(img), "gamma_stage": lambda: gam(img),
-           "clahe_cv": lambda: cl.apply(img)}
+           "default_local": lambda: loc(img), "clahe_cv": lambda: cl.apply(img)}
     for f in fns.values():  # warm-up (allocations, thread pool)
         f()
     wall = {k: [] for k in fns}
@@ -62,6 +66,7 @@ def run(ctx: BenchContext) -> list[Measure]:
         Measure("default_ms", wall["default"], "ms", peer="clahe_cv_ms", extra=extra),
         Measure("default_denoised_ms", wall["default_denoised"], "ms", peer="clahe_cv_ms"),
         Measure("gamma_stage_ms", wall["gamma_stage"], "ms", peer="clahe_cv_ms"),
+        Measure("default_local_ms", wall["default_local"], "ms", peer="clahe_cv_ms"),
         Measure("clahe_cv_ms", wall["clahe_cv"], "ms"),
         Measure("default_cpu_ms", cpu["default"], "ms", peer="clahe_cv_cpu_ms"),
         Measure("default_denoised_cpu_ms", cpu["default_denoised"], "ms", peer="clahe_cv_cpu_ms"),

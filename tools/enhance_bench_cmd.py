@@ -161,11 +161,11 @@ def _row(r) -> dict:
 
 def report(results: dict) -> str:
     lines = ["# lvio enhance-bench", "",
-             "Feature detector/descriptor: Shi-Tomasi corners above a noise-adaptive floor (2.5x the 99.9th "
-             "percentile response of the local sensor noise; lvio.enhance.features.corners, the front end's "
-             "detector) + upright ORB, Hamming ratio + mutual check; "
-             "pairs verified by the same-pose 3 px rule, sequences by LK tracking (forward-backward 1 px) and a "
-             "RANSAC fundamental matrix (1 px). "
+             "Feature detector/descriptor: Shi-Tomasi corners on the Rec. 601 gray above a noise-adaptive floor "
+             "(2.5x the 99.9th percentile response of the local sensor noise, corrected for its spatial "
+             "correlation; lvio.enhance.features.corners, the front end's detector) + upright ORB, Hamming ratio "
+             "+ mutual check; pairs verified by the same-pose 3 px rule, sequences by pyramidal LK tracking "
+             "(41x41 window, 3 levels, forward-backward 1 px) and a RANSAC fundamental matrix (1 px). "
              "Match success = verified / extracted (points in the first image).",
              "Quality protocol: sRGB 8-bit, full image, no GT-mean correction; PSNR over all channels, "
              "SSIM (Gaussian 11x11, sigma 1.5) averaged over channels, CIEDE2000 mean. NIQE/BRISQUE: not "
