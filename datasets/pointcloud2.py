@@ -69,8 +69,22 @@ class TimeInfo:
     note: str = ""
 
 
+_DTYPES: dict[tuple, np.dtype] = {}  # (fields, point_step, big-endian) -> dtype: one per cloud layout
+
+
 def cloud_dtype(fields, point_step: int, is_bigendian: bool = False) -> np.dtype:
     """Structured dtype for one point: every PointField at its offset, itemsize ``point_step``."""
+    key = (tuple((str(f.name), int(f.offset), int(f.datatype), int(f.count)) for f in fields), int(point_step),
+           bool(is_bigendian))
+    dt = _DTYPES.get(key)
+    if dt is None:
+        dt = _build_dtype(fields, point_step, is_bigendian)
+        if len(_DTYPES) < 64:
+            _DTYPES[key] = dt
+    return dt
+
+
+def _build_dtype(fields, point_step: int, is_bigendian: bool) -> np.dtype:
     names, formats, offsets = [], [], []
     order = ">" if is_bigendian else "<"
     for f in fields:
@@ -128,15 +142,16 @@ def infer_time_offsets(values: np.ndarray, field: str, header_stamp: float,
     Tries the driver's documented unit first, then s/ms/us/ns. Values within a minute of the
     header stamp (after scaling) are absolute stamps and are referenced to the header. If all
     offsets are <= 0 the header stamps the sweep END (velodyne_pointcloud >= 1.6 in some modes):
-    the stamp moves to the first point and offsets become >= 0.
+    the stamp moves to the first point and offsets become >= 0. The result is a new array, never a
+    view of ``values``.
     """
-    v = values.astype(np.float64, copy=False)
-    if v.size == 0:
+    if values.size == 0:
         return TimeInfo(None, header_stamp, "none", False, "no points")
+    v = np.ascontiguousarray(values)
     default = TIME_FIELDS.get(field) or ("s" if values.dtype.kind == "f" else "ns")
     order = [default] + [u for u in UNIT_SCALES if u != default]
     lo, hi = span_range
-    vmin, vmax = float(v.min()), float(v.max())
+    vmin, vmax = float(v.min()), float(v.max())  # exact: float64 rounding is monotonic
     fallback: TimeInfo | None = None
     for unit in order:
         s = UNIT_SCALES[unit]
@@ -153,23 +168,30 @@ def infer_time_offsets(values: np.ndarray, field: str, header_stamp: float,
                                             f"{field} is float32 absolute time: too coarse for per-point times")
             continue
         if lo <= span <= hi:
-            rel = v * s - offset0
-            return _referenced(rel, header_stamp, unit, absolute)
+            return _referenced(v, vmin, s, offset0, header_stamp, unit, absolute)
         if unit == default and 0 < span < lo and not absolute:
-            fallback = _referenced(v * s, header_stamp, unit, False, f"span {span:.4f} s is shorter than a sweep")
+            fallback = _referenced(v, vmin, s, 0.0, header_stamp, unit, False,
+                                   f"span {span:.4f} s is shorter than a sweep")
     if fallback is not None:
         return fallback
     return TimeInfo(None, header_stamp, "none", False,
                     f"{field} span {vmax - vmin:g} (raw) fits no unit for a {lo}..{hi} s sweep")
 
 
-def _referenced(rel: np.ndarray, header_stamp: float, unit: str, absolute: bool, note: str = "") -> TimeInfo:
-    r0 = float(rel.min())
+def _referenced(v: np.ndarray, vmin: float, scale: float, offset0: float, header_stamp: float, unit: str,
+                absolute: bool, note: str = "") -> TimeInfo:
+    """float32 offsets ``v * scale - offset0`` (float64 arithmetic), shifted to start at 0 when the
+    header stamps the sweep end. ``vmin``: ``v.min()`` (min(v s - o) = vmin s - o: monotonic)."""
+    r0 = vmin * scale - offset0
     stamp = header_stamp
     if r0 < 0.0:
         stamp = header_stamp + r0
-        rel = rel - r0
         note = (note + "; " if note else "") + f"header stamps the sweep end: stamp moved by {r0:.4f} s"
+    if v.dtype == np.float32 and scale == 1.0 and offset0 == 0.0 and r0 >= 0.0:
+        return TimeInfo(v.copy(), stamp, unit, absolute, note)  # float32 s: the round trip is the identity
+    rel = v.astype(np.float64) * scale - offset0
+    if r0 < 0.0:
+        rel -= r0
     return TimeInfo(rel.astype(np.float32), stamp, unit, absolute, note)
 
 
@@ -217,19 +239,17 @@ def decode_pointcloud2(msg, topic: str = "lidar", options: CloudOptions | None =
             raise DataError(f"PointCloud2 has no {c!r} field (fields: {list(names)})", topic,
                             "lvio needs x, y, z coordinates")
     header_stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-    from numpy.lib.recfunctions import structured_to_unstructured
-
-    xyz = np.ascontiguousarray(structured_to_unstructured(arr[["x", "y", "z"]], dtype=np.float32))
+    # one contiguous column per coordinate: tests and copies on strided (N, 3) views are ~3x slower
+    x, y, z = (np.ascontiguousarray(arr[c], dtype=np.float32) for c in "xyz")
     n_raw = int(arr.size)
-    if np.isfinite(xyz.reshape(-1)).all():  # column tests: numpy reduces (N, 3) along axis 1 slowly
-        valid = (xyz[:, 0] != 0) | (xyz[:, 1] != 0) | (xyz[:, 2] != 0)
-    else:
-        l1 = np.abs(xyz).sum(axis=1)  # NaN/inf anywhere -> not finite; all three zero -> 0
-        valid = np.isfinite(l1) & (l1 > 0)
+    valid = (x != 0) | (y != 0) | (z != 0)  # all three exactly 0: the driver's "no return"
+    if not (np.isfinite(x).all() and np.isfinite(y).all() and np.isfinite(z).all()):
+        valid &= np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
     n_invalid = n_raw - int(np.count_nonzero(valid))
     pts = arr[valid] if n_invalid else arr
     if n_invalid:
-        xyz = xyz[valid]
+        x, y, z = x[valid], y[valid], z[valid]
+    xyz = np.stack([x, y, z], axis=1)
     if "intensity" in names:
         intensity = pts["intensity"].astype(np.float32)
     elif "reflectivity" in names:

@@ -1,7 +1,9 @@
 """ROS1 ``.bag`` and ROS2 (sqlite3 ``.db3`` / ``.mcap``) logs as a :class:`~lvio.datasets.base.Dataset`.
 
 Reading goes through ``rosbags.highlevel.AnyReader`` (message definitions come from the bag;
-``velodyne_msgs`` is registered as a fallback for bags without them). Sensor topics are taken
+``velodyne_msgs`` is registered as a fallback for bags without them); an intact ROS1 bag's messages
+are read through its index as zero-copy slices of its chunks
+(:class:`~lvio.datasets.ros1_chunks.Ros1IndexedMessages`). Sensor topics are taken
 from :class:`BagTopics` or auto-detected by message type (sensor_msgs/PointCloud2,
 velodyne_msgs/VelodyneScan, sensor_msgs/Imu, sensor_msgs/Image, sensor_msgs/CompressedImage).
 
@@ -20,7 +22,8 @@ colour or gray and a 1/2/4/8 reduction done inside the JPEG decoder
 (counted in :class:`BagStats`).
 
 Damaged files. A message that fails to deserialize or decode is counted in :class:`BagStats`
-and skipped; a damaged record makes the reader skip ahead instead of stopping. A ROS1 bag whose
+and skipped; a damaged record makes the reader skip ahead instead of stopping (an intact ROS1
+bag's index reader skips exactly the messages of a damaged chunk or record). A ROS1 bag whose
 index is missing or damaged (e.g. truncated while recording) is read by a sequential scan of
 its chunks (:class:`Ros1Salvage`), and so is an ``.mcap`` file cut short (:class:`McapSalvage`):
 every complete message before the damage is recovered; a cut sqlite3 ``.db3`` is read up to its
@@ -45,6 +48,7 @@ from lvio.datasets.db3_recovery import Db3Salvage, expected_message_count
 from lvio.datasets.images import ImageDecode, ImageMode, decode_compressed_image, decode_raw_image
 from lvio.datasets.mcap_recovery import McapSalvage
 from lvio.datasets.pointcloud2 import CloudOptions, decode_pointcloud2
+from lvio.datasets.ros1_chunks import indexed_messages
 from lvio.datasets.ros1_recovery import Ros1Salvage
 from lvio.datasets.ros_types import (
     COMPRESSED,
@@ -102,12 +106,18 @@ class BagStats:
     # what was counted (bag time ns / sweep stamp), so a message or sweep read twice counts once
     _zero_seen: set = field(default_factory=set, repr=False)
     _capped_seen: set = field(default_factory=set, repr=False)
+    _corrupt_seen: set = field(default_factory=set, repr=False)
     errors: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)  # not damage, but worth a look (e.g. clocks)
     salvaged: bool = False
     salvage_note: str = ""
 
-    def add_error(self, text: str) -> None:
+    def add_error(self, text: str, key: tuple | None = None) -> None:
+        """Count one damaged message; ``key`` (topic, time) counts a message met twice (probe, seek) once."""
+        if key is not None:
+            if key in self._corrupt_seen:
+                return
+            self._corrupt_seen.add(key)
         self.n_corrupt += 1
         if len(self.errors) < 20:
             self.errors.append(text)
@@ -248,6 +258,8 @@ class RosbagDataset:
         self.velodyne_return_mode = velodyne_return_mode
         self._reader = _open_reader(self.path, self.stats)
         self._is_ros1 = self.path.suffix == ".bag"
+        # an intact ROS1 bag: messages as zero-copy slices of its chunks (rosbags' index, lvio's reading)
+        self._source = indexed_messages(self._reader) or self._reader
         self.bag_topics: dict[str, tuple[str, int]] = {}  # every topic: (msgtype, count)
         for c in self._reader.connections:
             mt, n = self.bag_topics.get(c.topic, (c.msgtype, 0))
@@ -294,13 +306,21 @@ class RosbagDataset:
     def _messages(self, conns, start: int | None = None, stop: int | None = None):
         """The reader's messages, surviving damaged records: on a read error the position is
         recorded, the reader restarts just after the last good message and steps forward
-        (1 us, x8 each failure) until it reads again; the skipped span is counted."""
+        (1 us, x8 each failure) until it reads again; the skipped span is counted. Through lvio's
+        ROS1 index reader exactly the unreadable messages are counted and skipped."""
+        if self._source is not self._reader:
+            def unreadable(conn, t_ns: int, exc: Exception) -> None:
+                self.stats.add_error(f"{conn.topic} @ bag time {t_ns * 1e-9:.3f}: unreadable message "
+                                     f"({exc.__class__.__name__}: {exc}); skipped", (conn.topic, t_ns))
+
+            yield from self._source.messages(conns, start=start, stop=stop, on_error=unreadable)
+            return
         t_last = start
         step = 1_000
         end = self._reader.end_time
         while True:
             try:
-                for item in self._reader.messages(conns, start=t_last, stop=stop):
+                for item in self._source.messages(conns, start=t_last, stop=stop):
                     step = 1_000
                     t_last = item[1] + 1
                     yield item
@@ -422,7 +442,7 @@ class RosbagDataset:
             try:
                 yield t_ns * 1e-9, self._deserialize(raw, msgtype)
             except Exception as exc:  # noqa: BLE001
-                self.stats.add_error(f"{topic} @ {t_ns * 1e-9:.3f}: {exc.__class__.__name__}: {exc}")
+                self.stats.add_error(f"{topic} @ {t_ns * 1e-9:.3f}: {exc.__class__.__name__}: {exc}", (topic, t_ns))
 
     def __iter__(self) -> Iterator[Measurement]:
         return self.read()
@@ -475,7 +495,7 @@ class RosbagDataset:
                 try:
                     payload = payload.result()
                 except Exception as exc:  # noqa: BLE001 - a corrupt frame is counted, the log goes on
-                    self.stats.add_error(f"camera frame @ {item[0]:.3f}: {exc}")
+                    self.stats.add_error(f"camera frame @ {item[0]:.3f}: {exc}", ("camera", item[0]))
                     return
             yield payload
 
@@ -495,7 +515,8 @@ class RosbagDataset:
                     else:
                         items = self._decode(s, self._deserialize(raw, s.msgtype), decoders, t_ns)
                 except Exception as exc:  # noqa: BLE001 - counted, reported by `lvio info`
-                    self.stats.add_error(f"{s.topic} @ {t_ns * 1e-9:.3f}: {exc.__class__.__name__}: {exc}")
+                    self.stats.add_error(f"{s.topic} @ {t_ns * 1e-9:.3f}: {exc.__class__.__name__}: {exc}",
+                                         (s.topic, t_ns))
                     continue
                 for stamp, kind, payload in items:
                     if not (lo <= stamp < hi):
@@ -511,7 +532,7 @@ class RosbagDataset:
                             try:
                                 payload = fn(msg, topic, self.image_decode)
                             except Exception as exc:  # noqa: BLE001 - a corrupt frame is counted
-                                self.stats.add_error(f"{topic} @ {stamp:.3f}: {exc}")
+                                self.stats.add_error(f"{topic} @ {stamp:.3f}: {exc}", ("camera", stamp))
                                 continue
                     heapq.heappush(heap, (stamp, seq, kind, payload))
                     seq += 1
@@ -582,6 +603,8 @@ class RosbagDataset:
 
     def close(self) -> None:
         try:
+            if self._source is not self._reader:
+                self._source.close()
             self._reader.close()
         except Exception:  # noqa: BLE001 - closing twice or a salvage reader
             pass
