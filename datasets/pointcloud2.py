@@ -250,6 +250,7 @@ def decode_pointcloud2(msg, topic: str = "lidar", options: CloudOptions | None =
     if n_invalid:
         x, y, z = x[valid], y[valid], z[valid]
     xyz = np.stack([x, y, z], axis=1)
+    del x, y, z, valid  # freed before the other columns are allocated: they reuse the memory (fewer page faults)
     if "intensity" in names:
         intensity = pts["intensity"].astype(np.float32)
     elif "reflectivity" in names:
