@@ -30,7 +30,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from lvio.enhance.gamma import noise_sigma
-from lvio.enhance.parallel import run_rows
 
 
 @dataclass
@@ -83,29 +82,21 @@ def temporal_denoise(
     None). Returns (output, new history = output, state). ``sigma``: the noise (estimated if None).
 
     ``y_t = x_t -+ q[|x_t - y_{t-1}|]`` towards ``y_{t-1}`` (:func:`pull_lut`): absdiff, one 256-entry
-    table and four saturating min/max/add/subtract passes, all 8-bit OpenCV calls on two row bands in
-    parallel (:mod:`lvio.enhance.parallel`); one rounding (<= 0.5 levels) per step.
+    table and four saturating min/max/add/subtract passes, each one whole-image 8-bit OpenCV call
+    (OpenCV 5 spreads these over its own threads; two row bands on a Python worker thread measured
+    0.70 vs 0.52 ms per 1280x720 frame, load 2.3); one rounding (<= 0.5 levels) per step.
     """
     sigma = noise_sigma(x) if sigma is None else float(sigma)
     if prev is None or prev.shape != x.shape or prev.dtype != np.uint8 or cfg.weight >= 1.0 or sigma < cfg.min_noise:
         return x, x, DenoiseState(sigma, False)
-    h, w = x.shape[:2]
     kappa = _kappa(sigma, cfg)
     lut = (_D - np.round(kappa * _D)).astype(np.uint8)  # pull_lut
     full = np.flatnonzero(np.round(255.0 * kappa) == 255.0)  # gain_lut == 255: from the newest frame
     moving = int(full[0]) if full.size else 256
-    out = np.empty_like(x)
-    static: list[int] = []  # static-pixel counts of the row bands (every 4th row and column)
-
-    def band(r: slice) -> None:
-        xr, pr = x[r], prev[r]
-        diff = cv2.absdiff(xr, pr)
-        q = cv2.LUT(diff, lut)
-        # y = x - q where x > prev, x + q where x < prev: with a = x - q <= b = x + q (saturating),
-        # y = max(a, min(b, prev)) (x > prev: prev <= a; x < prev: b <= prev; x = prev: q = 0)
-        cv2.max(cv2.subtract(xr, q), cv2.min(cv2.add(xr, q), pr), dst=out[r])
-        static.append(int(np.count_nonzero(diff[(-r.start) % 4::4, ::4] < moving)))
-
-    run_rows(band, h, w)
-    n = ((h + 3) // 4) * ((w + 3) // 4)
-    return out, out, DenoiseState(sigma, True, float(sum(static)) / n)
+    diff = cv2.absdiff(x, prev)
+    q = cv2.LUT(diff, lut)
+    # y = x - q where x > prev, x + q where x < prev: with a = x - q <= b = x + q (saturating),
+    # y = max(a, min(b, prev)) (x > prev: prev <= a; x < prev: b <= prev; x = prev: q = 0)
+    out = cv2.max(cv2.subtract(x, q), cv2.min(cv2.add(x, q), prev))
+    sample = diff[::4, ::4]  # static fraction over every 4th row and column
+    return out, out, DenoiseState(sigma, True, float(np.count_nonzero(sample < moving)) / sample.size)

@@ -31,19 +31,21 @@ The LK window (41, not VINS's 21): demosaiced (Bayer) sensor noise is spatially 
 21x21 window averages few independent noise samples and LK's solution wanders (a mono render of the
 same simulator frames, white noise, tracked at 98.5 %). Measured on every sequence and every
 method (60 frames each; the verification thresholds fixed at 1 px), window 21 / 27 / 31 / 35 / 41:
-simulator dark stretch, then-default enhancement 85.9 / 87.9 / 88.6 / 89.4 / 90.5 %, raw 84.1 ->
-92.1 %, AGCWD 60.8 -> 74.7 %; back-lit 90.4 / 92.3 / 92.8 / 93.4 / 93.9 %, raw 87.0 -> 89.8 %, CLAHE
-90.6 -> 93.7 %; from 21 to 41 success rises for every method that keeps more than a few corners
-(CLAHE alone, 8 per frame in the dark, stays at 47-49 %; HE and MSR keep 1 per frame there, 0 %);
-EuRoC (plain, derived dark, derived back-lit) stays at 97.5-100 % for every window (HE, the
-lowest, 97.6 -> 99.5 % derived dark). Window 51 adds about one point more (dark 89.7 -> 90.7 % with
-the global-gamma default at denoise weight 0.5) at 1.4x the LK cost; 4 or 2 pyramid levels and
-tighter termination (40 iterations / 0.001 px) changed nothing (+-0.5 points); a Gaussian pre-blur
-of the tracker's images (sigma 1 / 1.5 px, windows 21-31; raw, dehaze, AGCWD, gamma on the dark
-stretch) lowered success by 2-6 points: low-passed noise still moves with the noise. Cost per frame pair at 640x360 (one
-thread, CPU, load ~2, ~290-370 points): forward + backward LK 11.7-12.2 ms at 21x21, 20.7-23.8 ms
-at 41x41 (31x31 costs the same as 41x41 here), detection 7-8 ms; a front end tracking 150 points
-pays about half that.
+simulator dark stretch, then-default enhancement (``gamma.base`` 0.9, denoise weight 0.5) 85.9 /
+87.9 / 88.6 / 89.4 / 90.5 %, raw 84.1 -> 92.1 %, AGCWD 60.8 -> 74.7 %; back-lit 90.4 / 92.3 / 92.8
+/ 93.4 / 93.9 %, raw 87.0 -> 89.8 %, CLAHE 90.6 -> 93.7 %; from 21 to 41 success rises for every
+method that keeps more than a few corners (CLAHE alone, 8 per frame in the dark, stays at 47-49 %;
+HE and MSR keep 1 per frame there, 0 %). Re-measured at 41 on 2026-12-18 with the current code:
+all of these reproduced except CLAHE back-lit, 94.0 %. EuRoC (plain, derived dark, derived
+back-lit) at 41: 99.2-100 % for every method except MSR on the derived dark copy, 96.0 % (HE there
+97.6 % at 21, 99.5 % at 41). Window 51 adds about one point more (dark 89.7 -> 90.7 % with the
+global-gamma default at denoise weight 0.5) at 1.4x the LK cost; 4 or 2 pyramid levels and
+tighter termination (40 iterations / 0.001 px) changed nothing (+-0.5 points); a Gaussian
+pre-blur of the tracker's images (sigma 1 / 1.5 px, windows 21-31; raw, dehaze, AGCWD, gamma on
+the dark stretch) lowered success by 2-6 points: low-passed noise still moves with the noise.
+Cost per frame pair at 640x360 (one thread, CPU, load ~2, ~290-370 points): forward + backward LK
+11.7-12.2 ms at 21x21, 20.7-23.8 ms at 41x41 (31x31 costs the same as 41x41 here), detection 7-8
+ms; a front end tracking 150 points pays about half that.
 
 Match success (the seed paper's measure) = verified matches / points extracted in the first image.
 """

@@ -14,10 +14,11 @@ Both operate on 8-bit luminance (see :mod:`lvio.enhance.color`). Cost (1280x720 
 the frame statistics (white point, noise) use every 4th row and column, the exposure solve a
 1024-bin histogram of a 160 px copy made by 2x2 halvings (the illumination map's blurs only run
 when there is a per-pixel term, ``base`` < 1). The full-resolution work is one table look-up for a
-global curve (``base`` 1, lvio's default: :func:`lut_rows`), or for the per-pixel power
-``exp(gamma * log(x))`` an interpolation between two 8-bit tone curves read with one 16-bit table
-look-up and a weight up-sampled band by band (:func:`apply_log_curve`, :func:`upsample_rows`),
-both on two row bands in parallel (:mod:`lvio.enhance.parallel`). Measured with
+global curve (``base`` 1, lvio's default: one ``cv2.LUT``, which OpenCV 5 runs on its own thread
+pool), or for the per-pixel power ``exp(gamma * log(x))`` an interpolation between two 8-bit tone
+curves read with one 16-bit table look-up and a weight up-sampled band by band
+(:func:`apply_log_curve`, :func:`upsample_rows`) on two row bands in parallel
+(:mod:`lvio.enhance.parallel`). Measured with
 ``lvio bench enhance`` (gamma_stage_ms; default_local_ms with the per-pixel term): see
 :mod:`lvio.tools.bench_enhance`.
 """
@@ -298,18 +299,6 @@ def upsample_rows(small: np.ndarray, w: int, h: int, rows: slice) -> np.ndarray:
     return part[rows.start - s0 * fy: rows.stop - s0 * fy]
 
 
-def lut_rows(lum: np.ndarray, lut: np.ndarray) -> np.ndarray:
-    """``cv2.LUT(lum, lut)`` on two row bands in parallel (:func:`lvio.enhance.parallel.run_rows`)."""
-    h, w = lum.shape[:2]
-    out = np.empty_like(lum)
-
-    def band(r: slice) -> None:
-        cv2.LUT(lum[r], lut, dst=out[r])
-
-    run_rows(band, h, w)
-    return out
-
-
 def apply_log_curve(lum: np.ndarray, curve: np.ndarray, local_small: np.ndarray, max_err: float = 1.0,
                     weight: tuple[float, float, np.ndarray | None] | None = None) -> np.ndarray:
     """``255 exp(curve[x] * l(x, y))``: a global tone curve given as its log (256 entries, <= 0)
@@ -333,8 +322,8 @@ def apply_log_curve(lum: np.ndarray, curve: np.ndarray, local_small: np.ndarray,
     curve = curve.astype(np.float32).ravel()
     l_lo, l_hi, t = weight_small(local_small) if weight is None else weight
     dl = l_hi - l_lo
-    if t is None:  # one global curve: a table look-up on two row bands (cv2.LUT runs on one thread)
-        return lut_rows(lum, _u8_curve(l_lo, curve))
+    if t is None:  # one global curve: one table look-up (parallel inside OpenCV; row bands cost more)
+        return cv2.LUT(lum, _u8_curve(l_lo, curve))
     bound = 255.0 * float(np.max((dl * curve) ** 2 / 8.0 * np.exp(l_lo * curve)))
     if bound <= max_err:
         y_a, y_b = _u8_curve(l_lo, curve), _u8_curve(l_hi, curve)  # y_a >= y_b (curve <= 0)
@@ -386,13 +375,14 @@ def illumination_gamma_luma(
         noise = _noise_of(sample) if max_noise is not None and target is not None else 0.0
         return (255.0 if white_pct is None else float(_white_point_of(sample, white_pct))), noise
 
-    job = spawn(stats)  # in parallel with the illumination map
-    if base == 1.0:  # global gamma: the map is not needed, only the down-sampled copy (exposure)
+    if base == 1.0:  # global gamma: no map, only the down-sampled copy (exposure); too little work
+        white, noise = stats()  # to hide a thread hand-off behind
         small = area_resize(lum, *_small_size(lum, width))
         illum = small
     else:
+        job = spawn(stats)  # in parallel with the illumination map
         illum, small = illumination(lum, width, sigmas)
-    white, noise = job.result()
+        white, noise = job.result()
     mean_in = float(small.mean())  # input mean level, before the white stretch
     # m is smoothed in the frame's own units (before the white stretch, which changes per frame)
     m = None if smooth is None else float(smooth("mean", np.float64(illum.mean())))

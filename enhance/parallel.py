@@ -1,12 +1,15 @@
-"""One worker thread for the enhancement chain: row bands of per-pixel passes, and small jobs run
-beside the caller's own work.
+"""One worker thread for the per-pixel (2-D) gamma: row bands of its per-pixel passes, and small
+jobs run beside the caller's own work.
 
-``cv2.split`` and ``cv2.LUT`` with an 8-bit table (~0.5 ms per 1280x720 frame) do not use OpenCV's
-thread pool, and the small-image steps of the 2-D gamma (frame statistics, the illumination map,
-the exposure solve) are serial Python + OpenCV calls. Every OpenCV call releases the GIL, so a
-second Python thread runs them on the second core: :func:`run_rows` splits a pixel-wise pass into
-two row bands (the result does not depend on the split, tested), :func:`spawn` starts an
-independent job. Both follow ``cv2.getNumThreads()`` (1: everything in the caller's thread).
+The small-image steps of the 2-D gamma (frame statistics, the illumination map, the exposure
+solve) are serial Python + OpenCV calls, and its interpolation pass is a chain of short OpenCV
+calls. Every OpenCV call releases the GIL, so a second Python thread runs them on the second core:
+:func:`run_rows` splits a pixel-wise pass into two row bands (the result does not depend on the
+split, tested), :func:`spawn` starts an independent job. Both follow ``cv2.getNumThreads()`` (1:
+everything in the caller's thread). Single whole-image calls that OpenCV 5 already spreads over its
+own pool (``cv2.LUT``, 8-bit arithmetic) are not split: on the default's global-curve path and the
+temporal denoise, two bands measured slower (1280x720, load ~2: ``cv2.LUT`` 0.12 ms as one call,
+0.20 ms on two bands), and the default does not use this module.
 """
 
 from __future__ import annotations

@@ -28,14 +28,30 @@ and on the simulator's dark / back-lit frames (LK tracking success, :mod:`lvio.e
 (+3 dB, SSIM +0.3), CLAHE clip 1.0 / 4x4 (clip 2 / 8x8 costs 0.7 dB and twin matches), no post-gamma
 blur (it raises LOL SSIM 0.60 -> 0.75 but lowers LK tracking success on the simulator's frames), the
 noise budget (sim dark stretch LK success 54 -> 71 %, LOL unchanged for budgets 12-25). Per-pixel
-term (``base`` 0.9, the previous default) vs none (1), same code, 16:17-16:32, load 2-7: LOL
-19.61 vs 20.00 dB, SSIM 0.596 vs 0.644, Delta-E 9.95 vs 9.70, verified twin matches 2058 vs 2164;
-simulator dark / back-lit stretch LK success (41x41, denoise weight 0.4) 90.9 / 94.0 % at 189 / 328
-corners per frame (172 / 308 verified tracks) vs 90.6 / 93.1 % at 235 / 359 (213 / 334 verified);
-EuRoC 100 % either way; 1.5 ms more CPU per
-1280x720 frame (``default_local_ms`` in ``lvio bench enhance``). Denoise weight 0.4 (was 0.5):
-dark stretch 89.7 -> 90.6 % LK success at 176 -> 235 corners per frame (back-lit unaffected: its
-noise is below 8 levels; 0.3: 90.5 % at 333); every spatial filter tried lowered it.
+term (``base`` 0.9, the previous default) vs none (1), same code, ``lvio enhance-bench`` 2026-12-18:
+LOL 19.61 vs 20.00 dB, SSIM 0.596 vs 0.644, Delta-E 9.95 vs 9.70, verified twin matches 2058 vs
+2164; simulator dark / back-lit stretch LK success (41x41, denoise weight 0.4) 90.9 / 93.9 % at
+189 / 328 corners per frame (172 / 308 verified tracks) vs 90.6 / 92.8 % at 235 / 359 (213 / 333
+verified); EuRoC 100 % either way; 0.9-1.4 ms more per 1280x720 frame (wall,
+``default_local_ms`` in ``lvio bench enhance``, below). Denoise weight 0.4 (was 0.5): dark stretch
+89.7 -> 90.6 % LK success at 176 -> 235 corners per frame (back-lit unaffected: its noise is below
+8 levels; 0.3: 90.5 % at 333); every spatial filter tried lowered it. CLAHE clip 0.8 / 1.0 / 1.2 /
+1.5 (4x4 tiles), LOL: 20.02 / 20.00 / 19.96 / 19.90 dB, Delta-E 9.69 / 9.70 / 9.72 / 9.77, verified
+twin matches 2153 / 2164 / 2145 / 2114. LOL, the default against the other methods (same run):
+PSNR 20.00 dB vs HE 16.82, MSR 18.28, dehaze 8.03, AGCWD 9.01, CLAHE 6.34, raw 5.64; Delta-E 9.70
+vs 12.76 / 11.69 / 36.38 / 31.42 / 42.50 / 44.98; verified twin matches 2164 vs raw 1959, CLAHE
+1969, AGCWD 1598, MSR 2125 -- but the 2-D gamma alone keeps 2166 and the default's gamma stage
+alone 2169: CLAHE costs a few twin matches (3654 points against 3898, at 59.2 % success against
+55.6 %).
+
+The seed paper's ordering raw < Retinex < adaptive gamma < CLAHE < gamma + CLAHE (match success)
+is not reproduced as a success-rate ordering on the simulator (same bench run): in the dark
+stretch the noise-adaptive detector keeps only the strongest corners of frames it cannot lift
+safely, so raw tracks 92.1 % of 28 corners per frame, MSR and HE 0 % of 1 (the noise they amplify
+raises the floor above all structure), AGCWD 74.7 % of 146, the 2-D gamma 90.0 % of 32, CLAHE
+48.6 % of 8, gamma + CLAHE 88.3 % of 34 and the default (with its temporal stage) 90.6 % of 235,
+i.e. 213 verified tracks per frame against raw's 26; back-lit: raw 89.8, MSR 92.3, AGCWD 90.4,
+CLAHE 94.0, gamma + CLAHE (= default: noise below the temporal stage's 8 levels) 92.8 %.
 
 Frame-to-frame consistency: :class:`Enhancer` smooths the global tone curve (in the log domain)
 and the mean illumination with an exponential moving average (``temporal``), so a lamp entering
@@ -43,14 +59,24 @@ the view eases the frame to its new curve instead of making it jump.
 
 Cost (1280x720 gray, ``lvio bench enhance``, shared 2-core machine): the default is the frame
 statistics (every 4th row and column: white point, noise; a 160 px copy by 2x2 halvings for the
-exposure, solved on a 1024-bin histogram), one tone-curve look-up on two row bands
-(:mod:`lvio.enhance.parallel`), OpenCV's CLAHE, and the temporal stage's noise check. CLAHE is ~5.5
-ms of CPU work, ~75 % of the default. BENCH_NUMBERS
+exposure, solved on a 1024-bin histogram), one ``cv2.LUT`` for the tone curve, OpenCV's CLAHE and
+the temporal stage's noise check, all in the caller's thread (OpenCV 5 spreads the whole-image calls
+over its own two threads; the Python worker thread of :mod:`lvio.enhance.parallel` measured slower
+for them). Its own CLAHE pass is ~3.7 ms of the default's 5.6-6.3 ms CPU time. Three runs,
+2026-12-18 07:18-07:19, 1-minute load 2.46 / 2.42 / 2.42, wall-time medians of 200: default 2.99 /
+3.03 / 3.49 ms (p90 3.4-5.4) against plain OpenCV CLAHE 1.89 / 1.90 / 2.24 ms in the same runs,
+0.63 / 0.63 / 0.64x CLAHE's speed (1.56-1.59x its time); with the temporal stage on (a noisy
+dark stream) 3.51 / 3.61 / 4.19 ms, 0.54 / 0.53 / 0.54x; with the per-pixel term (``gamma.base``
+0.9) 3.89 / 3.93 / 4.91 ms, 0.49 / 0.48 / 0.46x. Both targets (<= 5 ms, within 2x of CLAHE) are
+met by the default, with and without the temporal stage; the per-pixel variant misses the 2x.
+Same machine, same hour, before the worker thread was taken off this path (load 4.0 / 4.0 / 3.9):
+default 3.44 / 3.15 / 3.34 ms at 0.60 / 0.61 / 0.61x, with the temporal stage 0.47-0.49x.
 
 Methods (``METHODS``): ``raw``, ``he``, ``msr``, ``dehaze`` (inverted-image dark channel),
 ``agcwd`` (adaptive gamma alone, Huang 2013), ``gamma2d`` (the illumination-adaptive 2-D gamma
-alone, ``gamma.local_base``), ``gamma`` (the default's gamma stage alone, an ablation), ``clahe`` (alone), ``gamma_clahe`` (the default without its temporal stage, an
-ablation: the paper's "gamma + CLAHE"), ``default``.
+alone, ``gamma.local_base``), ``gamma`` (the default's gamma stage alone, an ablation), ``clahe``
+(alone), ``gamma_clahe`` (the default without its temporal stage, an ablation: the paper's "gamma +
+CLAHE"), ``default``.
 """
 
 from __future__ import annotations

@@ -226,8 +226,9 @@ def test_default_on_one_frame_is_gamma_clahe_and_sequences_get_denoised():
 
 
 def test_row_bands_match_one_band_and_denoise_is_the_exact_filter():
-    """The 2-band (threaded) fast paths (gamma interpolation, denoise) give the same bytes as one
-    band; the 8-bit recursive filter is the real-valued one to within its single rounding."""
+    """The 2-band (threaded) gamma interpolation gives the same bytes as one band, and so does the
+    denoise with OpenCV on one thread; the 8-bit recursive filter is the real-valued one to within
+    its single rounding."""
     from lvio.enhance.denoise import TemporalDenoiseConfig, temporal_denoise
     from lvio.enhance.parallel import n_bands
 
@@ -284,14 +285,14 @@ def test_exposure_exponent_from_histogram_matches_the_pixel_mean():
         assert 0.15 < g0 < 1.0 and abs(float(np.mean(np.exp(g0 * lx))) - 0.6) < 2e-3
 
 
-def test_global_gamma_is_one_table_on_two_bands():
-    """base 1 (no per-pixel term): one tone curve, the same bytes on two bands as cv2.LUT on one."""
+def test_global_gamma_is_one_table():
+    """base 1 (no per-pixel term): one tone curve applied by one table look-up."""
     big = cv2.resize(lamp_scene(), (1280, 720), interpolation=cv2.INTER_LINEAR)
     out, st = G.illumination_gamma_luma(big, base=1.0, target=0.6, white_pct=99.9)
     assert st.gamma_min == st.gamma_max == pytest.approx(st.g0, rel=1e-6)
     lut = G.gamma_lut(st.g0, st.white)
     assert np.abs(out.astype(int) - cv2.LUT(big, lut)).max() <= 1  # the curve is rounded once either way
-    assert np.array_equal(G.lut_rows(big, lut), cv2.LUT(big, lut))
+    assert len(np.unique(out[big == 40])) == 1  # one level in, one level out: no per-pixel term
 
 
 def test_default_gamma_is_frame_global_and_gamma2d_is_per_pixel():

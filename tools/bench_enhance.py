@@ -1,20 +1,21 @@
 """Benchmark ``enhance``: ms per 1280x720 gray frame, lvio's default vs plain OpenCV CLAHE.
 
-The frame is synthesised (seeded): a textured roadway-like scene, dark (mean ~15/255) with a lamp
-and sensor noise. Each repetition times the default pipeline (``Enhancer()``: frame-adaptive gamma +
-CLAHE; its temporal denoise skips this frame: noise ~6.7 < 8 levels), the default with the temporal
-stage forced on (``default_denoised``: the cost on a noisy dark stream), its gamma stage alone, the
-default with the per-pixel (illumination-adaptive) gamma term switched on (``default_local``:
-``gamma.base`` = ``gamma.local_base``, 0.9) and a bare ``cv2.createCLAHE(2.0, (8, 8)).apply`` back to
-back, so all five see the same machine load; the ratio is reported via ``Measure.peer`` (> 1: faster
-than the peer; the target is default within 2x of CLAHE, i.e. ratio >= 0.5, and <= 5 ms). The
-default uses OpenCV's two threads and the enhancement worker thread (:mod:`lvio.enhance.parallel`),
-CLAHE OpenCV's two threads. ``*_cpu`` measures use process CPU time (all threads), which a loaded
-machine disturbs less than wall time; CPU time that the two cores spend waiting on each other
-counts in neither.
+The frame is synthesised (seeded): a textured roadway-like scene, dark (mean 35/255, median 34)
+with a lamp and sensor noise. Each repetition times the default pipeline (``Enhancer()``:
+frame-adaptive gamma + CLAHE; its temporal denoise skips this frame: noise 6.1 < 8 levels after
+the tone curve), the default with the temporal stage forced on (``default_denoised``: the cost on a
+noisy dark stream), its gamma stage alone, the default with the per-pixel (illumination-adaptive)
+gamma term switched on (``default_local``: ``gamma.base`` = ``gamma.local_base``, 0.9) and a bare
+``cv2.createCLAHE(2.0, (8, 8)).apply`` back to back, so all five see the same machine load; the
+ratio is reported via ``Measure.peer`` (> 1: faster than the peer; the target is default within 2x
+of CLAHE, i.e. ratio >= 0.5, and <= 5 ms). The default and CLAHE use OpenCV's two threads;
+``default_local`` also the enhancement worker thread (:mod:`lvio.enhance.parallel`). ``*_cpu``
+measures use process CPU time (all threads), which a loaded machine disturbs less than wall time;
+CPU time that the two cores spend waiting on each other counts in neither.
 
 Measured on the shared 2-core machine (numbers and load in :mod:`lvio.enhance.pipeline`): the
-default's own CLAHE pass is the same work as the peer's and ~75 % of the default's CPU time.
+default's own CLAHE pass (clip 1, 4x4 tiles) costs the same as the peer's, ~3.7 ms of CPU time,
+59-67 % of the default's.
 """
 
 from __future__ import annotations
