@@ -1,12 +1,12 @@
 """Reading a ROS1 ``.bag``'s messages through its index without copying their bytes.
 
 rosbags' ROS1 reader copies every chunk into a ``BytesIO``, copies every message out of it and
-parses every record header into a dict (~10 ms CPU per second of a VLP-16 + IMU + 30 Hz JPEG log
-on this machine). :class:`Ros1IndexedMessages` keeps rosbags' index (``Reader.indexes``,
+parses every record header into a dict (8.2-8.7 ms CPU per second of ``lvio bench io``'s VLP-16 +
+200 Hz IMU + 30 Hz JPEG log on this 2-core machine, against 0.61-0.65 ms here). :class:`Ros1IndexedMessages` keeps rosbags' index (``Reader.indexes``,
 ``Reader.chunks``) but serves each message as a ``memoryview`` slice of its chunk: uncompressed
 chunks are slices of a read-only ``mmap`` of the file, bz2/lz4 chunks are decompressed once into
 bytes. rosbags' deserializer accepts memoryviews and returns ``uint8[]`` fields as numpy views,
-so a CompressedImage payload reaches the JPEG decoder without a copy (~1 ms per log second).
+so a CompressedImage payload reaches the JPEG decoder without a copy.
 
 Record layout (wiki.ros.org/Bags/Format/2.0): uint32 header length, header fields (uint32 length,
 ``name=value``), uint32 data length, data. Index entries point at MSGDATA records (op 2); CONNECTION

@@ -11,9 +11,9 @@ seconds per process CPU second (all threads), which the machine's load disturbs 
 of ROS's compressed_image_transport, which records sensor_msgs/CompressedImage in most robot logs.
 The same log at quality 90 is read as a comparison (``*_q90``), so the input is never made easier
 silently. Frame content: a smooth texture plus sigma-4 white sensor noise on every pixel, which
-JPEG spends bits on; it is kept because it is pessimistic: 94 KB and 1.8 ms per frame (gray 1/2,
-one thread) at quality 80 against a median 73 KB and 1.6 ms for 44 frames of lvio's simulated
-roadway camera (datasets/sim, Bayer sensor model) encoded the same way, measured here.
+JPEG spends bits on; it is kept because it is pessimistic: 94 KB and 1.25-1.29 ms per frame (gray
+1/2, one thread, cv2 5.1) at quality 80, against a median 65 KB and 0.99 ms (0.71-1.38 ms) for 44
+frames spread over lvio's simulated roadway (datasets/sim, 1280x720) encoded the same way.
 
 **The estimator's variant is ``read_rtf_gray_half``** (quality 80): the visual front end tracks
 on grayscale images at half resolution (``image_mode="gray", image_reduce=2``, scaled inside the
@@ -26,7 +26,20 @@ to it. Comparisons: ``read_rtf_gray_half_q90``, ``read_rtf_gray`` (full size), `
 (:func:`cpu_budget`: message reading, IMU rows, PointCloud2 deserialise + decode, CompressedImage
 deserialise, JPEG decode) and reports CPU ms per log second; with 2 cores the wall real-time
 factor cannot exceed 2000 / their sum. JPEG decoding is bound by the entropy (Huffman) decoding,
-which the DCT scaling cannot skip, and is ~90 % of the sum.
+which the DCT scaling cannot skip (the same frames at 1/8: 0.97 ms), and is 86-87 % of the sum.
+
+**Measured** (session 4, this 2-core machine shared with other jobs; 7 runs of ``lvio bench io``,
+1-minute load 1.9-6.6): ``read_rtf_gray_half`` medians 12.9, 19.0, 20.5, 20.7, 21.0, 23.5 and
+35.4x (median 20.7x): the target is met at the median, and the spread is the machine's load, not
+the loader. ``read_rtf_gray_half_per_cpu`` 18.9-20.8 log s per CPU s, i.e. ~20x on a single core;
+the 35.4x run had the second core free. CPU budget 47.8-54.1 ms per log s: JPEG 41.3-45.8
+(1.38-1.53 ms per frame), PointCloud2 decode 5.1-6.4 (0.27-0.29 ms per 28.8k-point scan whose
+bytes are in cache; the rest is the first touch of its 630 KB and of fresh output pages),
+message reading 0.7-1.1 (rosbags' own reader: 8.2-8.7), IMU rows, PointCloud2 and
+CompressedImage deserialisation 0.1-0.2 each. The main thread (reading, LiDAR and IMU decoding, ordering, thread
+hand-off) spends 7.2-9.2 ms per log s; the two decode threads the rest. Quality 90:
+``read_rtf_gray_half_q90`` 9.9-24.7x, 12.1-13.7 per CPU s, budget 73.7-86.6 ms (180 KB, 2.3-2.6 ms
+per frame). LiDAR + IMU alone: 118-223x.
 """
 
 from __future__ import annotations
