@@ -179,4 +179,12 @@ def indexed_messages(reader) -> Ros1IndexedMessages | None:
         return None
     if any(c.owner is not r for c in reader.connections):
         return None
-    return Ros1IndexedMessages(r)
+    src = Ros1IndexedMessages(r)
+    try:  # the index entries must be (time, chunk_pos, offset) rows pointing at known chunks
+        e = src._entries(reader.connections[0].id) if reader.connections else np.zeros((0, 3), np.int64)
+        if e.ndim != 2 or e.shape[1] != 3 or (len(e) and int(e[0, 1]) not in r.chunks):
+            raise ValueError(f"index entries of shape {e.shape}")
+    except Exception:  # noqa: BLE001 - another rosbags index layout: read through rosbags instead
+        src.close()
+        return None
+    return src

@@ -104,6 +104,17 @@ def test_damaged_chunk_behind_intact_index_loses_only_its_messages(tmp_path, com
     ds.close()
 
 
+def test_unexpected_index_layout_falls_back_to_rosbags(tmp_path, monkeypatch):
+    from lvio.datasets import ros1_chunks
+
+    path = _bag(tmp_path / "b.bag", "none")
+    want = [m.stamp for m in RosbagDataset(path).read()]
+    monkeypatch.setattr(ros1_chunks.Ros1IndexedMessages, "_entries", lambda self, cid: np.zeros((1, 2), np.int64))
+    ds = RosbagDataset(path)
+    assert ds._source is ds._reader and [m.stamp for m in ds.read()] == want
+    ds.close()
+
+
 def test_read_through_index_equals_rosbags_path(tmp_path):
     path = _bag(tmp_path / "b.bag", "none")
     a, b = RosbagDataset(path, image_mode="gray"), RosbagDataset(path, image_mode="gray")
