@@ -94,6 +94,21 @@ def velocity_hold_factor(key_v0: int, key_v1: int, u_world: np.ndarray, sigma: f
     return gtsam.CustomFactor(model, [key_v0, key_v1], error)
 
 
+def velocity_along_prior_factor(key_v: int, u_world: np.ndarray, speed: float, sigma: float
+                                ) -> gtsam.CustomFactor:
+    """Prior on the velocity's component along a unit world direction: r = (u . v - speed) / sigma."""
+    u = np.asarray(u_world, dtype=float) / np.linalg.norm(u_world)
+    model = gtsam.noiseModel.Unit.Create(1)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+        v = values.atVector(this.keys()[0])
+        if H is not None:
+            H[0] = u[None] / sigma
+        return np.array([(u @ v - speed) / sigma])
+
+    return gtsam.CustomFactor(model, [key_v], error)
+
+
 def cap_information(information: np.ndarray, min_sigma_rot: float, min_sigma_pos: float) -> np.ndarray:
     """Cap a 6x6 [rot, trans] information so no direction is more certain than the given sigmas.
 

@@ -24,11 +24,13 @@ from typing import Literal
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
+from lvio.backend.cruise import CruiseConfig, CruiseSpeed
 from lvio.backend.lidar_factor import (
     cap_information,
     point_to_plane_factor,
     pose_prior_factor,
     select_correspondences,
+    velocity_along_prior_factor,
     velocity_hold_factor,
 )
 from lvio.frontends.base import PoseProposal
@@ -62,6 +64,14 @@ class SmootherConfig:
     degenerate_hold: bool = True  # hold the velocity along LiDAR-degenerate translation directions
     degenerate_hold_sigma: float = 1e-4  # m/s per keyframe: how firmly (must beat the IMU's ~1e-3)
     degenerate_min_translation: float = 0.7  # |translation part| of a degenerate 6-vector to count as one
+    cruise_seed: bool = True  # when a hold begins, a prior on the held speed: the least-squares path speed
+                              # of the last cruise_window s of observed keyframes (backend/cruise.py)
+    cruise_window: float = 10.0  # s
+    cruise_sigma_floor: float = 0.003  # m/s: the seed is never more certain than this
+    cruise_max_angle_deg: float = 30.0  # deg: seed a held direction only when it is this close to the velocity
+    cruise_min_speed: float = 0.2  # m/s: no seed below this speed
+    hold_max_accel: float = 0.05  # m/s^2: no hold while the IMU shows this acceleration along the direction
+                                  # (speeding up / braking: constant velocity would be wrong there)
     relinearize_threshold: float = 0.05
     max_velocity: float = 30.0  # m/s: reset above (VINS)
     max_accel_bias: float = 2.5  # m/s^2
@@ -96,6 +106,10 @@ class SmootherHealth:
     imu_gap: bool = False
     zupt: bool = False
     n_velocity_holds: int = 0  # constant-velocity factors along LiDAR-degenerate directions
+    n_holds_accelerating: int = 0  # holds skipped: the IMU showed acceleration along the direction
+    hold_accel: float = float("nan")  # m/s^2, largest |u . a_imu| over the hold candidates u
+    cruise_speed: float = float("nan")  # m/s: held speed seeded from the cruise speed (first held keyframe)
+    cruise_note: str = ""  # why no seed could be made, when a hold began without one
     lidar_factor: str = "none"  # "pose" | "points" | "none"
     n_lidar_residuals: int = 0
     n_extra_factors: int = 0
@@ -124,6 +138,9 @@ class FixedLagSmoother:
         self.k = -1
         self.latest: KeyframeState | None = None
         self.n_resets = 0
+        self.cruise = CruiseSpeed(CruiseConfig(window=cfg.cruise_window, min_span=0.6 * cfg.cruise_window,
+                                               sigma_floor=cfg.cruise_sigma_floor))
+        self._held_prev = False  # the previous keyframe had a velocity hold
         self._new_smoother()
 
     def _new_smoother(self) -> None:
@@ -209,9 +226,7 @@ class FixedLagSmoother:
         if lidar is not None and lidar.ok:
             self._add_lidar(pend, k, lidar, correspondences, h)
         if c.degenerate_hold and lidar is not None and lidar.ok and not zero_velocity:
-            for u in self._degenerate_translations(lidar, T_init):
-                pend.graph.add(velocity_hold_factor(V(k - 1), V(k), u, c.degenerate_hold_sigma))
-                h.n_velocity_holds += 1
+            self._add_holds(pend, k, lidar, T_init, prev.v_world, np.asarray(v_pred, float), dt, h)
         if zero_velocity:
             pend.graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, c.zupt_sigma)))
             h.zupt = True
@@ -233,6 +248,10 @@ class FixedLagSmoother:
         if problem:
             est = self._reset(k, t, T_pred, v_pred, prev, problem)
             h.reset, h.ok, h.reason = True, False, problem
+            self.cruise.reset()
+        elif h.n_velocity_holds == 0 and lidar is not None and lidar.ok and not zero_velocity:
+            self.cruise.add(t, est.T_world_imu[:3, 3], float(np.linalg.norm(est.v_world)))
+        self._held_prev = h.n_velocity_holds > 0
         h.update_ms = 1e3 * (time.perf_counter() - t0)
         h.speed = float(np.linalg.norm(est.v_world))
         h.accel_bias_norm = float(np.linalg.norm(est.bias[:3]))
@@ -252,6 +271,41 @@ class FixedLagSmoother:
             info = cap_information(lidar.information * c.lidar_info_scale, c.lidar_min_sigma_rot, c.lidar_min_sigma_pos)
             pend.graph.add(pose_prior_factor(X(k), lidar.T_world_imu, info))
             h.lidar_factor = "pose"
+
+    def _add_holds(self, pend: _Pending, k: int, lidar: PoseProposal, T: np.ndarray, v_prev: np.ndarray,
+                   v_pred: np.ndarray, dt: float, h: SmootherHealth) -> None:
+        """Constant-velocity holds along the LiDAR's degenerate translation directions, none along a
+        direction in which the IMU shows the body speeding up or braking (``hold_max_accel``: mean IMU
+        acceleration over the keyframe interval, ``(v_pred - v_prev) / dt``). Holding weak (not yet
+        degenerate) directions too was measured worse (sim roadway, 4 seeds: the held speed was wrong)."""
+        c = self.cfg
+        accel = (v_pred - v_prev) / dt
+        held = []
+        for u in self._degenerate_translations(lidar, T):
+            h.hold_accel = float(np.nanmax([h.hold_accel, abs(u @ accel)]))
+            if abs(u @ accel) > c.hold_max_accel:
+                h.n_holds_accelerating += 1
+                continue
+            pend.graph.add(velocity_hold_factor(V(k - 1), V(k), u, c.degenerate_hold_sigma))
+            h.n_velocity_holds += 1
+            held.append(u)
+        if held and c.cruise_seed and not self._held_prev:
+            self._seed_cruise(pend, k, held, v_pred, h)
+
+    def _seed_cruise(self, pend: _Pending, k: int, held: list[np.ndarray], v_pred: np.ndarray,
+                     h: SmootherHealth) -> None:
+        """A hold begins: a prior on the held speed along the travel direction from the cruise speed."""
+        est, why = self.cruise.estimate(h.t)
+        if est is None:
+            h.cruise_note = why
+            return
+        speed = float(np.linalg.norm(v_pred))
+        cos_max = np.cos(np.radians(self.cfg.cruise_max_angle_deg))
+        for u in held:
+            along = float(u @ v_pred)
+            if speed >= self.cfg.cruise_min_speed and abs(along) >= cos_max * speed:
+                pend.graph.add(velocity_along_prior_factor(V(k), u, np.sign(along) * est.speed, est.sigma))
+                h.cruise_speed = est.speed
 
     def _degenerate_translations(self, lidar: PoseProposal, T: np.ndarray) -> list[np.ndarray]:
         """World unit directions of the proposal's (mostly translational) degenerate directions."""

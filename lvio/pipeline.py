@@ -95,6 +95,9 @@ class ScanHealth:
     imu_gap: bool = False
     zupt: bool = False  # zero-velocity prior added (at rest)
     velocity_hold: bool = False  # velocity held along a LiDAR-degenerate direction
+    hold_accel: float = float("nan")  # m/s^2, largest IMU acceleration along a hold candidate (none held above
+                                      # smoother.hold_max_accel)
+    cruise_speed: float = float("nan")  # m/s: a hold began here, its speed seeded from the cruise speed
     smoother_reset: bool = False
     smoother_reason: str = ""
     smoother_ms: float = 0.0
@@ -224,7 +227,8 @@ class Estimator:
             h.smoother_reset, h.smoother_reason, h.smoother_ms = sm_h.reset, sm_h.reason, sm_h.update_ms
             h.imu_gap = h.imu_gap or sm_h.imu_gap
             h.zupt = sm_h.zupt
-            h.velocity_hold = sm_h.n_velocity_holds > 0
+            h.velocity_hold, h.hold_accel = sm_h.n_velocity_holds > 0, sm_h.hold_accel
+            h.cruise_speed = sm_h.cruise_speed
             h.speed, h.bias_gyro, h.bias_accel = sm_h.speed, sm_h.gyro_bias_norm, sm_h.accel_bias_norm
         else:  # 3. non-keyframe: the LiDAR match if trusted, else the IMU prediction
             T = result.proposal.T_world_imu if result.proposal.ok else T_pred

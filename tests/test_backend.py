@@ -52,7 +52,7 @@ def _pose_info(rot_sigma=0.1 * np.pi / 180, pos_sigma=0.01, weak_axis=None):
 
 
 def _run(cfg, buf, truth, kf_dt=0.2, duration=6.0, weak_axis=None, noise_seed=1, gap_at=None, weak_span=(0, 99),
-         still=False):
+         still=False, report_degenerate=False):
     params = make_params(_noise(), G)
     sm = FixedLagSmoother(cfg, params)
     T0, v0 = truth.predict(np.array([0.0]))
@@ -70,7 +70,10 @@ def _run(cfg, buf, truth, kf_dt=0.2, duration=6.0, weak_axis=None, noise_seed=1,
         xi = np.r_[np.radians(0.1) * rng.standard_normal(3), 0.01 * rng.standard_normal(3)]
         Tm = (gtsam.Pose3(Tt) * gtsam.Pose3.Expmap(xi)).matrix()
         weak = weak_axis if weak_span[0] <= t <= weak_span[1] else None
-        prop_l = PoseProposal("lidar", t, Tm, _pose_info(weak_axis=weak), True)
+        health = None
+        if report_degenerate and weak is not None:  # the front end names the degenerate direction, as LidarHealth
+            health = SimpleNamespace(degenerate_dirs=[list(np.eye(6)[3 + weak])])
+        prop_l = PoseProposal("lidar", t, Tm, _pose_info(weak_axis=weak), True, health)
         est, h = sm.add_keyframe(t, Tp[0], vp[0], pim, prop_l)
         healths.append(h)
         errs.append(np.linalg.norm(est.T_world_imu[:3, 3] - Tt[:3, 3]))
@@ -96,6 +99,19 @@ def test_smoother_degenerate_pose_information_carried_by_imu():
     _, errs, healths = _run(SmootherConfig(lag=2.0), buf, truth, weak_axis=0, weak_span=(2.0, 4.0), still=True)
     assert not any(h.reset for h in healths)
     assert errs.max() < 0.10, errs
+
+
+def test_velocity_hold_skipped_while_imu_shows_acceleration():
+    """The constant-velocity hold along a degenerate direction is a cruise model: while the IMU shows the
+    body speeding up or braking along it (here +-0.5 m/s^2 along body x), holding would be wrong."""
+    buf, truth = _scenario()
+    kw = dict(weak_axis=0, weak_span=(2.0, 4.0), still=True, report_degenerate=True)
+    _, errs, healths = _run(SmootherConfig(lag=2.0), buf, truth, **kw)
+    _, errs_forced, healths_forced = _run(SmootherConfig(lag=2.0, hold_max_accel=1e9), buf, truth, **kw)
+    assert sum(h.n_holds_accelerating for h in healths) >= 5
+    assert sum(h.n_velocity_holds for h in healths_forced) >= 9
+    assert errs.max() < 0.10, errs
+    assert errs_forced.max() > 2 * errs.max(), (errs_forced.max(), errs.max())
 
 
 def test_smoother_continues_across_imu_gap():
