@@ -282,8 +282,9 @@ class FixedLagSmoother:
         accel = (v_pred - v_prev) / dt
         held = []
         for u in self._degenerate_translations(lidar, T):
-            h.hold_accel = float(np.nanmax([h.hold_accel, abs(u @ accel)]))
-            if abs(u @ accel) > c.hold_max_accel:
+            a_u = abs(float(u @ accel))
+            h.hold_accel = float(np.nanmax([h.hold_accel, a_u]))
+            if a_u > c.hold_max_accel:
                 h.n_holds_accelerating += 1
                 continue
             pend.graph.add(velocity_hold_factor(V(k - 1), V(k), u, c.degenerate_hold_sigma))
@@ -300,10 +301,12 @@ class FixedLagSmoother:
             h.cruise_note = why
             return
         speed = float(np.linalg.norm(v_pred))
+        if speed < self.cfg.cruise_min_speed:
+            return
         cos_max = np.cos(np.radians(self.cfg.cruise_max_angle_deg))
         for u in held:
             along = float(u @ v_pred)
-            if speed >= self.cfg.cruise_min_speed and abs(along) >= cos_max * speed:
+            if abs(along) >= cos_max * speed:
                 pend.graph.add(velocity_along_prior_factor(V(k), u, np.sign(along) * est.speed, est.sigma))
                 h.cruise_speed = est.speed
 
