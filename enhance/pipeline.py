@@ -16,7 +16,12 @@ The default (``"default"``) is the seed paper's chain, adaptive gamma followed b
    lifted by the curve's slope at the mean level stays below ``gamma.max_noise`` (16 levels), so a
    noise-dominated frame is not amplified into fake corners (LOL's real low-light pairs lift 12-20
    levels of budget without reaching it; the simulator's dark stretch, sigma ~3.4, is capped);
-4. CLAHE on the luminance (clip 1.0, 4x4 tiles) for local contrast;
+4. CLAHE on the luminance (clip 1.0, 4x4 tiles) for local contrast, applied to a base layer
+   (:func:`lvio.enhance.clahe.clahe_base_luma`, ``clahe.base_box`` 5): CLAHE maps the 5x5 box mean
+   of the gamma stage's output and the detail (output minus mean) is added back at unit gain. The
+   tiles still set each region's brightness and contrast, but fine structure and sensor noise keep
+   the gamma curve's slope instead of each tile's CLAHE slope, and the tile histograms are those of
+   the scene, not widened by its noise (a base/detail split as in local tone mapping; below);
 5. temporal denoise (sequences only, :mod:`lvio.enhance.denoise`): a motion-adaptive recursive
    filter on the enhanced luminance (static weight 0.4, motion beyond 3 sigma), skipped when the
    frame's noise is below 8 levels; a single image (LOL) is unaffected.
@@ -27,7 +32,8 @@ and on the simulator's dark / back-lit frames (LK tracking success, :mod:`lvio.e
 41x41 window), see the enhance-bench report: the white-point stretch (+1.5 dB), Lab instead of HSV-V
 (+3 dB, SSIM +0.3), CLAHE clip 1.0 / 4x4 (clip 2 / 8x8 costs 0.7 dB and twin matches), no post-gamma
 blur (it raises LOL SSIM 0.60 -> 0.75 but lowers LK tracking success on the simulator's frames), the
-noise budget (sim dark stretch LK success 54 -> 71 %, LOL unchanged for budgets 12-25). Per-pixel
+noise budget (sim dark stretch LK success 54 -> 71 %, LOL unchanged for budgets 12-25). The next two
+paragraphs were measured with CLAHE on the gamma stage's output itself (``clahe.base_box`` 1). Per-pixel
 term (``base`` 0.9, the previous default) vs none (1), same code, ``lvio enhance-bench`` 2026-12-18:
 LOL 19.61 vs 20.00 dB, SSIM 0.596 vs 0.644, Delta-E 9.95 vs 9.70, verified twin matches 2058 vs
 2164; simulator dark / back-lit stretch LK success (41x41, denoise weight 0.4) 90.9 / 93.9 % at
@@ -37,21 +43,44 @@ verified); EuRoC 100 % either way; 0.9-1.4 ms more per 1280x720 frame (wall,
 89.7 -> 90.6 % LK success at 176 -> 235 corners per frame (back-lit unaffected: its noise is below
 8 levels; 0.3: 90.5 % at 333); every spatial filter tried lowered it. CLAHE clip 0.8 / 1.0 / 1.2 /
 1.5 (4x4 tiles), LOL: 20.02 / 20.00 / 19.96 / 19.90 dB, Delta-E 9.69 / 9.70 / 9.72 / 9.77, verified
-twin matches 2153 / 2164 / 2145 / 2114. LOL, the default against the other methods (same run):
-PSNR 20.00 dB vs HE 16.82, MSR 18.28, dehaze 8.03, AGCWD 9.01, CLAHE 6.34, raw 5.64; Delta-E 9.70
-vs 12.76 / 11.69 / 36.38 / 31.42 / 42.50 / 44.98; verified twin matches 2164 vs raw 1959, CLAHE
-1969, AGCWD 1598, MSR 2125 -- but the 2-D gamma alone keeps 2166 and the default's gamma stage
-alone 2169: CLAHE costs a few twin matches (3654 points against 3898, at 59.2 % success against
-55.6 %).
+twin matches 2153 / 2164 / 2145 / 2114; tiles 2 / 3 / 6 / 8 at clip 1.0: 2180 / 2150 / 2151 / 2147.
+CLAHE on the image itself cost twin matches against the gamma stage alone (2164 vs 2169; 3654
+points against 3878 at 59.2 % success against 55.9 %): its per-tile slope amplifies noise and
+flattens the rarer levels of a tile, and the detector's noise floor keeps fewer corners.
+
+Base layer for CLAHE (``clahe.base_box``), 2026-12-18, LOL twin matches / PSNR / SSIM / Delta-E and
+simulator dark / back-lit LK success (verified tracks per frame), with the temporal stage: none (1)
+2164 / 20.00 / 0.644 / 9.70, 90.6 % (213) / 92.8 % (333); box 3x3 2276 / 20.05 / 0.652 / 9.67,
+92.9 % (182) / 92.4 % (340); box 5x5 (default) 2282 / 20.04 / 0.661 / 9.65, 91.1 % (246) / 92.3 %
+(356), EuRoC plain / derived dark / derived back-lit 100 % at 393 / 355 / 218 corners per frame;
+box 7x7 2194 / 20.05 / 0.660 / 9.63, 89.9 % (243) / 91.7 % (320); Gaussian sigma 1 / 1.5
+px 2233 / 2234 twin matches; box 5x5 with clip 0.8 / 1.2 2250 / 2289 at 20.27 / 19.77 dB (sim
+success within 0.6 points of clip 1.0), with tiles 2 / 3 2287 / 2248 (back-lit 91.5 / 90.2 %);
+half-resolution base (``pyrDown``, the tone offset up-sampled) 2197. CLAHE of the smoothed image
+without adding the detail back is a post-gamma blur (LOL, Gaussian sigma 0.7 / 1 / 1.5 px: 2430 /
+2483 / 1993 twin matches of 4463 / 6389 / 6157 points, SSIM 0.75-0.78: blurred noise makes
+corners; not used, see above). The temporal stage skips more frames now: the noise it measures is
+the gamma stage's, not CLAHE's amplified one (a lamp scene with uniform 0..12 noise: 5.2 levels
+after the chain against 8.3 before).
+
+LOL, the default against the other methods, ``lvio enhance-bench`` 2026-12-18 08:20: PSNR 20.04 dB
+vs HE 16.82, MSR 18.28, dehaze 8.03, AGCWD 9.01, CLAHE 6.34, raw 5.64, the gamma stage alone
+19.79, the 2-D gamma 19.40; SSIM 0.661 vs 0.457 / 0.538 / 0.380 / 0.295 / 0.238 / 0.134 / 0.653 /
+0.648; Delta-E 9.65 vs 12.76 / 11.69 / 36.38 / 31.42 / 42.50 / 44.98 / 9.98 / 10.21; verified twin
+matches 2282 (4021 points, 56.8 %) vs raw 1959 (3856, 50.8 %), CLAHE 1969 (3454, 57.0 %), AGCWD
+1598 (3909, 40.9 %), MSR 2125 (4003, 53.1 %), the gamma stage alone 2169 (3878, 55.9 %), the 2-D
+gamma alone 2166 (3898, 55.6 %).
 
 The seed paper's ordering raw < Retinex < adaptive gamma < CLAHE < gamma + CLAHE (match success)
 is not reproduced as a success-rate ordering on the simulator (same bench run): in the dark
 stretch the noise-adaptive detector keeps only the strongest corners of frames it cannot lift
 safely, so raw tracks 92.1 % of 28 corners per frame, MSR and HE 0 % of 1 (the noise they amplify
-raises the floor above all structure), AGCWD 74.7 % of 146, the 2-D gamma 90.0 % of 32, CLAHE
-48.6 % of 8, gamma + CLAHE 88.3 % of 34 and the default (with its temporal stage) 90.6 % of 235,
-i.e. 213 verified tracks per frame against raw's 26; back-lit: raw 89.8, MSR 92.3, AGCWD 90.4,
-CLAHE 94.0, gamma + CLAHE (= default: noise below the temporal stage's 8 levels) 92.8 %.
+raises the floor above all structure), AGCWD 74.7 % of 146, the 2-D gamma 90.0 % of 32, the gamma
+stage alone 89.5 % of 31, CLAHE 48.6 % of 8, gamma + CLAHE 85.6 % of 59 and the default (with its
+temporal stage) 91.1 % of 271, i.e. 246 verified tracks per frame against raw's 26; back-lit: raw
+89.8, MSR 92.3, AGCWD 90.4, the gamma stage alone 89.3, the 2-D gamma 90.0, CLAHE 94.0, gamma +
+CLAHE (= default: noise below the temporal stage's 8 levels) 92.3 % (356 verified tracks per frame
+against raw's 332).
 
 Frame-to-frame consistency: :class:`Enhancer` smooths the global tone curve (in the log domain)
 and the mean illumination with an exponential moving average (``temporal``), so a lamp entering
@@ -59,18 +88,21 @@ the view eases the frame to its new curve instead of making it jump.
 
 Cost (1280x720 gray, ``lvio bench enhance``, shared 2-core machine): the default is the frame
 statistics (every 4th row and column: white point, noise; a 160 px copy by 2x2 halvings for the
-exposure, solved on a 1024-bin histogram), one ``cv2.LUT`` for the tone curve, OpenCV's CLAHE and
-the temporal stage's noise check, all in the caller's thread (OpenCV 5 spreads the whole-image calls
-over its own two threads; the Python worker thread of :mod:`lvio.enhance.parallel` measured slower
-for them). Its own CLAHE pass is ~3.7 ms of the default's 5.6-6.3 ms CPU time. Three runs,
-2026-12-18 07:18-07:19, 1-minute load 2.46 / 2.42 / 2.42, wall-time medians of 200: default 2.99 /
-3.03 / 3.49 ms (p90 3.4-5.4) against plain OpenCV CLAHE 1.89 / 1.90 / 2.24 ms in the same runs,
-0.63 / 0.63 / 0.64x CLAHE's speed (1.56-1.59x its time); with the temporal stage on (a noisy
-dark stream) 3.51 / 3.61 / 4.19 ms, 0.54 / 0.53 / 0.54x; with the per-pixel term (``gamma.base``
-0.9) 3.89 / 3.93 / 4.91 ms, 0.49 / 0.48 / 0.46x. Both targets (<= 5 ms, within 2x of CLAHE) are
-met by the default, with and without the temporal stage; the per-pixel variant misses the 2x.
-Same machine, same hour, before the worker thread was taken off this path (load 4.0 / 4.0 / 3.9):
-default 3.44 / 3.15 / 3.34 ms at 0.60 / 0.61 / 0.61x, with the temporal stage 0.47-0.49x.
+exposure, solved on a 1024-bin histogram), one ``cv2.LUT`` for the tone curve, the 5x5 box mean,
+OpenCV's CLAHE of it, four saturating 8-bit passes for the detail and the temporal stage's noise
+check, all in the caller's thread (OpenCV 5 spreads the whole-image calls over its own two threads;
+the Python worker thread of :mod:`lvio.enhance.parallel` measured slower for them). Three runs,
+2026-12-18 08:25-08:26, 1-minute load 1.3 (3-7 in the minutes before), wall-time medians of 200:
+default 3.57 / 3.68 / 3.54 ms (p90 3.8-4.6) against plain OpenCV CLAHE 1.93 / 1.95 / 1.86 ms in the
+same runs, 0.54 / 0.53 / 0.52x CLAHE's speed (1.85-1.89x its time); with the temporal stage on (a
+noisy dark stream) 4.19 / 4.31 / 4.09 ms, 0.46 / 0.45 / 0.45x; with the per-pixel term
+(``gamma.base`` 0.9) 4.59 / 4.68 / 4.43 ms, 0.42x. The base layer costs ~0.5 ms (box mean 0.19,
+detail passes 0.18-0.25, CLAHE of the mean as of the image, 1.8 ms; interleaved, same load: default
+3.42-3.46 ms, with ``clahe.base_box`` 1 2.82-2.84 ms, 1.88-1.93x against 1.55-1.59x CLAHE's time).
+The default meets both targets (at most 5 ms, within 2x of CLAHE) without the temporal stage; with
+it, under 5 ms but 2.2x CLAHE's time (0.53-0.54x, 1.85-1.89x, with CLAHE on the image itself,
+2026-12-18 07:18). Two fused ``addWeighted`` passes for the detail measured slower (0.25 ms) than
+the four saturating ones.
 
 Methods (``METHODS``): ``raw``, ``he``, ``msr``, ``dehaze`` (inverted-image dark channel),
 ``agcwd`` (adaptive gamma alone, Huang 2013), ``gamma2d`` (the illumination-adaptive 2-D gamma
@@ -88,7 +120,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from lvio.enhance.baselines import dehaze_inverted_luma, msr_luma
-from lvio.enhance.clahe import clahe_luma
+from lvio.enhance.clahe import clahe_base_luma, clahe_luma
 from lvio.enhance.color import Space, apply_on_luminance
 from lvio.enhance.denoise import DenoiseState, TemporalDenoiseConfig, temporal_denoise
 from lvio.enhance.gamma import GammaState, agcwd_lut, illumination_gamma_luma
@@ -117,10 +149,14 @@ class GammaConfig:
 
 @dataclass
 class ClaheConfig:
-    """CLAHE: ``clip`` limit (OpenCV units, ~2-3) and ``tiles`` per side."""
+    """CLAHE: ``clip`` limit (OpenCV units, ~2-3) and ``tiles`` per side; ``base_box``: in the
+    default chain, CLAHE maps the ``base_box`` x ``base_box`` mean (px, odd) of the gamma stage's
+    output and the detail is added back at unit gain (1: CLAHE on the image itself; the ``clahe``
+    method always is)."""
 
     clip: float = 1.0
     tiles: int = 4
+    base_box: int = 5
 
 
 @dataclass
@@ -196,7 +232,8 @@ def _clahe(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
 
 
 def _gamma_clahe(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:
-    return _clahe(_gamma(v, cfg, st), cfg, st)
+    c = cfg.clahe
+    return clahe_base_luma(_gamma(v, cfg, st), c.clip, c.tiles, c.base_box)
 
 
 def _default(v: np.ndarray, cfg: EnhanceConfig, st: Enhancer) -> np.ndarray:

@@ -107,7 +107,7 @@ def test_enhance_bench_lol_ordering(tmp_path, shared):
     for base in ("raw", "he", "msr", "dehaze", "agcwd", "clahe"):
         assert d["psnr_db"] > r[base]["psnr_db"], base
         assert d["delta_e"] < r[base]["delta_e"], base
-    for base in ("raw", "clahe", "agcwd"):
+    for base in ("raw", "clahe", "agcwd", "gamma", "gamma2d"):  # gamma alone: the default's stage, and 2-D
         assert d["verified"] > r[base]["verified"], base
     assert d["psnr_db"] >= 18.0 and d["ssim"] >= 0.55
     assert cv2.imread(str(out / "montage.png")).shape[0] > 200

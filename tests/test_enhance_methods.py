@@ -216,7 +216,9 @@ def test_default_on_one_frame_is_gamma_clahe_and_sequences_get_denoised():
     assert np.array_equal(enhance(img, "default"), enhance(img, "gamma_clahe"))  # a single image: no history
     enh = Enhancer()
     rng = np.random.default_rng(8)
-    frames = [cv2.add(img, rng.integers(0, 12, img.shape, dtype=np.uint8)) for _ in range(5)]  # static, noisy
+    # static, noisy (sigma ~9 input levels: ~11 after the chain; CLAHE on the base layer leaves the noise at
+    # the gamma stage's slope, so the 0..12 noise used before now stays below the stage's 8 levels)
+    frames = [cv2.add(img, rng.integers(0, 32, img.shape, dtype=np.uint8)) for _ in range(5)]
     outs = [enh(f).astype(float) for f in frames]
     assert enh.stats.denoise.applied and enh.stats.denoise.noise >= 8 and enh.stats.denoise.static_fraction > 0.5
     ref = Enhancer(method="gamma_clahe")
@@ -302,3 +304,20 @@ def test_default_gamma_is_frame_global_and_gamma2d_is_per_pixel():
     g, loc = glob.stats.gamma, local.stats.gamma
     assert g.gamma_min == pytest.approx(g.gamma_max, rel=1e-6) == pytest.approx(g.g0, rel=1e-6)
     assert loc.gamma_min < loc.g0 < loc.gamma_max  # darker surroundings get a smaller exponent (more lift)
+
+
+def test_clahe_base_layer_is_clahe_of_the_mean_plus_detail():
+    """The default's CLAHE stage: CLAHE of the 5x5 box mean plus the detail at unit gain, saturated
+    exactly (the two 8-bit saturating steps equal the int16 sum); box 1 is plain CLAHE."""
+    from lvio.enhance.clahe import clahe_base_luma, clahe_luma
+
+    img = lamp_scene()
+    rng = np.random.default_rng(3)
+    img = cv2.add(cv2.multiply(img, 8), rng.integers(0, 40, img.shape, dtype=np.uint8))  # bright, noisy, clipped lamp
+    base = cv2.blur(img, (5, 5))
+    ref = np.clip(clahe_luma(base, 1.0, 4).astype(int) + img.astype(int) - base.astype(int), 0, 255)
+    assert np.array_equal(clahe_base_luma(img, 1.0, 4, 5), ref.astype(np.uint8))
+    assert np.array_equal(clahe_base_luma(img, 1.0, 4, 1), clahe_luma(img, 1.0, 4))
+    cfg = EnhanceConfig()
+    cfg.clahe.base_box = 1
+    assert not np.array_equal(enhance(img, "gamma_clahe"), enhance(img, "gamma_clahe", cfg))

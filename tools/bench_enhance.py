@@ -14,8 +14,8 @@ measures use process CPU time (all threads), which a loaded machine disturbs les
 CPU time that the two cores spend waiting on each other counts in neither.
 
 Measured on the shared 2-core machine (numbers and load in :mod:`lvio.enhance.pipeline`): the
-default's own CLAHE pass (clip 1, 4x4 tiles) costs the same as the peer's, ~3.7 ms of CPU time,
-59-67 % of the default's.
+default's own CLAHE pass (clip 1, 4x4 tiles, on the 5x5 box mean of the gamma stage's output)
+costs the same as the peer's, ~3.6-3.7 ms of CPU time, 55-57 % of the default's (6.5-6.6 ms).
 """
 
 from __future__ import annotations
