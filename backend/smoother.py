@@ -72,6 +72,8 @@ class SmootherConfig:
     cruise_min_speed: float = 0.2  # m/s: no seed below this speed
     hold_max_accel: float = 0.05  # m/s^2: no hold while the IMU shows this acceleration along the direction
                                   # (speeding up / braking: constant velocity would be wrong there)
+    hold_travel_only: bool = True  # hold only a direction within cruise_max_angle_deg of the travel direction
+                                   # while moving >= cruise_min_speed (see _add_holds)
     relinearize_threshold: float = 0.05
     max_velocity: float = 30.0  # m/s: reset above (VINS)
     max_accel_bias: float = 2.5  # m/s^2
@@ -107,6 +109,7 @@ class SmootherHealth:
     zupt: bool = False
     n_velocity_holds: int = 0  # constant-velocity factors along LiDAR-degenerate directions
     n_holds_accelerating: int = 0  # holds skipped: the IMU showed acceleration along the direction
+    n_holds_off_travel: int = 0  # holds skipped: the direction is not the travel direction (or no travel)
     hold_accel: float = float("nan")  # m/s^2, largest |u . a_imu| over the hold candidates u
     cruise_speed: float = float("nan")  # m/s: held speed seeded from the cruise speed (first held keyframe)
     cruise_note: str = ""  # why no seed could be made, when a hold began without one
@@ -277,11 +280,22 @@ class FixedLagSmoother:
         """Constant-velocity holds along the LiDAR's degenerate translation directions, none along a
         direction in which the IMU shows the body speeding up or braking (``hold_max_accel``: mean IMU
         acceleration over the keyframe interval, ``(v_pred - v_prev) / dt``). Holding weak (not yet
-        degenerate) directions too was measured worse (sim roadway, 4 seeds: the held speed was wrong)."""
+        degenerate) directions too was measured worse (sim roadway, 4 seeds: the held speed was wrong).
+
+        ``hold_travel_only``: a hold is the assumption "the robot keeps its speed along the roadway", so
+        only a direction near the travel direction is held. A degenerate direction across it -- in the
+        2 m corridor the LiDAR's weakest one at the start was height coupled with pitch, u ~ (-0.13, 0,
+        0.95) -- held while the robot accelerated forward turned every forward speed-up into climbing
+        (u . dv = 0 forces dv_z = 0.14 dv_x): +3.6 m of height over 60 m, ATE 0.19 m (0.03 m without)."""
         c = self.cfg
         accel = (v_pred - v_prev) / dt
+        speed = float(np.linalg.norm(v_pred))
+        cos_max = np.cos(np.radians(c.cruise_max_angle_deg))
         held = []
         for u in self._degenerate_translations(lidar, T):
+            if c.hold_travel_only and (speed < c.cruise_min_speed or abs(float(u @ v_pred)) < cos_max * speed):
+                h.n_holds_off_travel += 1
+                continue
             a_u = abs(float(u @ accel))
             h.hold_accel = float(np.nanmax([h.hold_accel, a_u]))
             if a_u > c.hold_max_accel:

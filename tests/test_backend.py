@@ -71,9 +71,17 @@ def _run(cfg, buf, truth, kf_dt=0.2, duration=6.0, weak_axis=None, noise_seed=1,
         Tm = (gtsam.Pose3(Tt) * gtsam.Pose3.Expmap(xi)).matrix()
         weak = weak_axis if weak_span[0] <= t <= weak_span[1] else None
         health = None
-        if report_degenerate and weak is not None:  # the front end names the degenerate direction, as LidarHealth
-            health = SimpleNamespace(degenerate_dirs=[list(np.eye(6)[3 + weak])])
-        prop_l = PoseProposal("lidar", t, Tm, _pose_info(weak_axis=weak), True, health)
+        if weak is not None and not isinstance(weak, int):  # a body direction [omega, v] (6,), unit
+            info = _pose_info()
+            P = np.eye(6) - np.outer(weak, weak)
+            info = P @ info @ P                              # no information along it
+            if report_degenerate:
+                health = SimpleNamespace(degenerate_dirs=[list(weak)])
+        else:
+            info = _pose_info(weak_axis=weak)
+            if report_degenerate and weak is not None:  # the front end names the degenerate direction, as LidarHealth
+                health = SimpleNamespace(degenerate_dirs=[list(np.eye(6)[3 + weak])])
+        prop_l = PoseProposal("lidar", t, Tm, info, True, health)
         est, h = sm.add_keyframe(t, Tp[0], vp[0], pim, prop_l)
         healths.append(h)
         errs.append(np.linalg.norm(est.T_world_imu[:3, 3] - Tt[:3, 3]))
@@ -106,12 +114,33 @@ def test_velocity_hold_skipped_while_imu_shows_acceleration():
     body speeding up or braking along it (here +-0.5 m/s^2 along body x), holding would be wrong."""
     buf, truth = _scenario()
     kw = dict(weak_axis=0, weak_span=(2.0, 4.0), still=True, report_degenerate=True)
-    _, errs, healths = _run(SmootherConfig(lag=2.0), buf, truth, **kw)
-    _, errs_forced, healths_forced = _run(SmootherConfig(lag=2.0, hold_max_accel=1e9), buf, truth, **kw)
+    # the body's heading swings off its velocity here: test the acceleration gate on its own
+    _, errs, healths = _run(SmootherConfig(lag=2.0, hold_travel_only=False), buf, truth, **kw)
+    forced = SmootherConfig(lag=2.0, hold_max_accel=1e9, hold_travel_only=False)
+    _, errs_forced, healths_forced = _run(forced, buf, truth, **kw)
     assert sum(h.n_holds_accelerating for h in healths) >= 5
     assert sum(h.n_velocity_holds for h in healths_forced) >= 9
     assert errs.max() < 0.10, errs
     assert errs_forced.max() > 2 * errs.max(), (errs_forced.max(), errs.max())
+
+
+def test_velocity_hold_only_along_travel():
+    """A degenerate direction across the travel direction (the 2 m corridor's height coupled with a bit of
+    forward motion, u ~ (-0.13, 0, 0.99)) is not held: holding u . v constant while the body speeds up along
+    x would turn the speed-up into climbing."""
+    buf, truth = _scenario()
+    u = np.r_[0.0, 0.0, 0.0, -0.13, 0.0, 1.0]
+    u /= np.linalg.norm(u)
+    kw = dict(weak_axis=u, weak_span=(1.0, 6.0), still=True, report_degenerate=True)
+    _, errs, healths = _run(SmootherConfig(lag=2.0), buf, truth, **kw)
+    loose = SmootherConfig(lag=2.0, hold_travel_only=False, hold_max_accel=1e9)
+    _, errs_held, healths_held = _run(loose, buf, truth, **kw)
+    assert sum(h.n_velocity_holds for h in healths) == 0
+    assert sum(h.n_holds_off_travel for h in healths) >= 20
+    assert sum(h.n_velocity_holds for h in healths_held) >= 20
+    # 5 s with no information along u: the IMU alone drifts ~0.2 m; held, the speed-up became ~2 m of climb
+    assert errs.max() < 0.4, errs.max()
+    assert errs_held.max() > 4 * errs.max(), (errs_held.max(), errs.max())
 
 
 def test_smoother_continues_across_imu_gap():

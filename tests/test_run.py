@@ -245,6 +245,21 @@ def test_lvio_demo_tiny(tmp_path):
     assert "ATE RMSE" in r.stdout
 
 
+@pytest.mark.slow
+def test_lvio_demo_corridor_accuracy(tmp_path):
+    """The 2 m corridor (doors, niches, a 90 deg corner at ~0.5 rad/s, a stop): ATE <= 0.10 m, and the height
+    stays put on its flat floor (a velocity hold across the travel direction once made it climb 3.6 m)."""
+    from lvio.datasets.trajectory import read_tum
+
+    out = tmp_path / "corridor"
+    r = _lvio("demo", "--preset", "corridor", "--out", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["ate"]["rmse"] <= 0.10, s["ate"]
+    z = read_tum(out / "trajectory.tum").p[:, 2]
+    assert np.ptp(z) < 1.0, np.ptp(z)
+
+
 def test_lvio_run_folder_of_clouds_lidar_only(synth, tmp_path):
     """A folder of KITTI .bin sweeps (no IMU, no ring, no per-point time) -> LiDAR-only odometry."""
     from lvio.datasets.trajectory import read_tum
