@@ -256,8 +256,10 @@ def test_lvio_demo_corridor_accuracy(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["ate"]["rmse"] <= 0.10, s["ate"]
+    assert abs(s["end_drift"]["vertical_m"]) < 1.0, s["end_drift"]
     z = read_tum(out / "trajectory.tum").p[:, 2]
     assert np.ptp(z) < 1.0, np.ptp(z)
+    assert "end-point drift" in r.stdout
 
 
 def test_lvio_run_folder_of_clouds_lidar_only(synth, tmp_path):

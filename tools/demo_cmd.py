@@ -1,8 +1,8 @@
 """``lvio demo``: simulate the coal-mine roadway in memory, run the LIO, evaluate against ground truth.
 
 Writes a run folder (trajectory.tum, map.ply, health.csv, summary.json with ATE and the along-track
-drift over the smooth, LiDAR-degenerate shotcrete stretch, config.yaml) plus top_view.png and
-ape_distance.png.
+drift over the smooth, LiDAR-degenerate shotcrete stretch, the end-point drift from the first pose,
+config.yaml) plus top_view.png and ape_distance.png.
 """
 
 from __future__ import annotations
@@ -56,6 +56,25 @@ def along_track_drift(gt: Trajectory, est: Trajectory, t0: float, t1: float) -> 
             "cross_track_m": float(np.linalg.norm(err - along * u))}
 
 
+def end_drift(gt: Trajectory, est: Trajectory) -> dict:
+    """Where the estimate ends up when only its first pose is put on the ground truth (no fit).
+
+    The SE(3)-aligned ATE can hide a steady drift by tilting the whole estimate (a 3.6 m climb over the
+    flat 60 m corridor showed as 0.19 m ATE); this reports the end-point error, its vertical part, and
+    the final yaw error, like odometry drift figures (% of the distance travelled)."""
+    from lvio.calibration import invert_T
+
+    t0, t1 = max(gt.t[0], est.t[0]), min(gt.t[-1], est.t[-1])
+    G0, G1, E0, E1 = _interp_pose(gt, t0), _interp_pose(gt, t1), _interp_pose(est, t0), _interp_pose(est, t1)
+    E1w = G0 @ invert_T(E0) @ E1                                    # the estimate started at the true pose
+    err = E1w[:3, 3] - G1[:3, 3]
+    R = G1[:3, :3].T @ E1w[:3, :3]
+    dist = float(gt.subset(np.nonzero((gt.t >= t0) & (gt.t <= t1))[0]).path_length)
+    return {"distance_m": dist, "end_error_m": float(np.linalg.norm(err)),
+            "end_error_pct": 100 * float(np.linalg.norm(err)) / max(dist, 1e-9),
+            "vertical_m": float(err[2]), "yaw_deg": float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))}
+
+
 def configure(p: argparse.ArgumentParser) -> None:
     p.description = (
         "Simulate the coal-mine roadway preset in memory (camera off), run the LiDAR-inertial estimator,\n"
@@ -85,6 +104,7 @@ def run_demo(preset: str, folder, cfg: RunConfig, seed: int = 0, sim_sets=None, 
     summary = run_estimator(ds, ds.calibration, cfg, folder, gt, viewer)
     est = read_tum(folder / "trajectory.tum")
     res = evaluate(gt, est, align="se3", assoc="interp")
+    summary["end_drift"] = end_drift(gt, est)
     summary["smooth_stretch"] = [{"name": n, **along_track_drift(gt, est, a, b)} for n, a, b in segment_times(ds)]
     plot_top_view(gt, [res.est_aligned], ["lvio (LIO)"], folder / "top_view.png",
                   title=f"sim:{preset}: ATE RMSE {res.ape['rmse']:.3f} m")
@@ -106,6 +126,9 @@ def run(args: argparse.Namespace) -> int:
         viewer.close()
     line = (f"lvio demo ({args.preset}): {s['duration_s']:.0f} s simulated, processed at "
             f"{s['realtime_factor']:.1f}x real time; ATE RMSE {s['ate']['rmse']:.3f} m")
+    d = s["end_drift"]
+    line += (f"; end-point drift {d['end_error_m']:.2f} m over {d['distance_m']:.0f} m ({d['end_error_pct']:.2f} %, "
+             f"vertical {d['vertical_m']:+.2f} m, yaw {d['yaw_deg']:+.2f} deg)")
     for seg in s["smooth_stretch"]:
         line += f"; along-track drift over '{seg['name']}' ({seg['distance_m']:.0f} m): {seg['along_track_m']:+.2f} m"
     print(line)
