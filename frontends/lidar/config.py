@@ -57,7 +57,11 @@ class LidarConfig:
     ringfree_plane_planarity: float = 0.6  # (l2 - l3) / l1 above (and low variation) -> plane
 
     # --- local map ---
-    map_keyframes: int = 20                # keyframes kept in the local map
+    map_keyframes: int = 40                # keyframes kept in the local map (~20 m at the LIO's 0.5 m map
+                                           # spacing). 20 -> 40, sim roadway seeds 0-5 ATE 0.139 / 0.176 /
+                                           # 0.280 / 0.186 / 0.101 / 0.386 -> 0.123 / 0.138 / 0.160 / 0.182 /
+                                           # 0.097 / 0.291 m (odometry drift, mostly yaw, renews with the
+                                           # window); 80: seed 2 0.270, seed 3 0.168; +6 % mean time per scan
     map_edge_voxel: float = 0.2            # m, edge map voxel
     map_plane_voxel: float = 0.2           # m, plane map voxel (0.4 biased z by ~2 cm and pitch by
                                            # ~0.1 deg per scan under the 1 m arched roof of sim corridor:
