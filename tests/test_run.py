@@ -260,6 +260,7 @@ def test_lvio_demo_corridor_accuracy(tmp_path):
     z = read_tum(out / "trajectory.tum").p[:, 2]
     assert np.ptp(z) < 1.0, np.ptp(z)
     assert "end-point drift" in r.stdout
+    assert (out / "drift_distance.png").stat().st_size > 10_000
 
 
 def test_lvio_run_folder_of_clouds_lidar_only(synth, tmp_path):

@@ -2,7 +2,7 @@
 
 Writes a run folder (trajectory.tum, map.ply, health.csv, summary.json with ATE and the along-track
 drift over the smooth, LiDAR-degenerate shotcrete stretch, the end-point drift from the first pose,
-config.yaml) plus top_view.png and ape_distance.png.
+config.yaml) plus top_view.png, ape_distance.png and drift_distance.png.
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 def run_demo(preset: str, folder, cfg: RunConfig, seed: int = 0, sim_sets=None, viewer=None) -> dict:
     """Simulate, run, evaluate; returns the summary (written to summary.json)."""
     from lvio.tools.metrics import evaluate
-    from lvio.tools.plots import plot_ape_over, plot_top_view
+    from lvio.tools.plots import plot_ape_over, plot_drift_from_start, plot_top_view
     from lvio.tools.run_cmd import open_source, run_estimator
 
     ds = open_source(f"sim:{preset}", seed, sim_sets)
@@ -109,6 +109,8 @@ def run_demo(preset: str, folder, cfg: RunConfig, seed: int = 0, sim_sets=None, 
     plot_top_view(gt, [res.est_aligned], ["lvio (LIO)"], folder / "top_view.png",
                   title=f"sim:{preset}: ATE RMSE {res.ape['rmse']:.3f} m")
     plot_ape_over([res], ["lvio (LIO)"], folder / "ape_distance.png", "distance")
+    plot_drift_from_start(evaluate(gt, est, align="origin", assoc="interp"), folder / "drift_distance.png",
+                          title=f"sim:{preset}: drift from the first pose")
     (folder / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return summary
 
@@ -132,5 +134,5 @@ def run(args: argparse.Namespace) -> int:
     for seg in s["smooth_stretch"]:
         line += f"; along-track drift over '{seg['name']}' ({seg['distance_m']:.0f} m): {seg['along_track_m']:+.2f} m"
     print(line)
-    print(f"wrote {folder}/ (trajectory.tum, map.ply, health.csv, summary.json, top_view.png, ape_distance.png)")
+    print(f"wrote {folder}/ (trajectory.tum, map.ply, health.csv, summary.json, top_view.png, ape_distance.png, drift_distance.png)")
     return 0

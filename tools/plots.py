@@ -74,6 +74,26 @@ def plot_ape_over(results: Sequence[EvalResult], names: Sequence[str], path: str
     return _save(fig, path)
 
 
+def plot_drift_from_start(res: EvalResult, path: str | Path, title: str = "") -> Path:
+    """Position error of an ``align="origin"`` evaluation (first poses coincide) split into along-track
+    (the ground truth's forward axis), lateral and vertical (world z) parts, against distance (m): a
+    steady drift shows as a ramp here even where an SE(3)-aligned APE hides it by tilting the estimate."""
+    Rg = res.gt.matrices()[:, :3, :3]
+    err = res.est_aligned.p - res.gt.p
+    fig = _figure(7.0, 3.6)
+    ax = fig.add_subplot()
+    for k, name in ((0, "along-track"), (1, "lateral")):
+        ax.plot(res.distance, np.einsum("ni,ni->n", err, Rg[:, :, k]), lw=1.0, label=name)
+    ax.plot(res.distance, err[:, 2], lw=1.0, label="vertical")
+    ax.axhline(0.0, color="k", lw=0.6)
+    ax.set_xlabel("distance travelled [m]")
+    ax.set_ylabel("error from start [m]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title or "drift from the first pose")
+    return _save(fig, path)
+
+
 def plot_ape_box(results: Sequence[EvalResult], names: Sequence[str], path: str | Path, title: str = "") -> Path:
     """Box plot (median, quartiles, 1.5 IQR whiskers, outliers) of each system's APE (m)."""
     fig = _figure(max(4.0, 1.2 * len(results) + 2), 4.0)
