@@ -32,3 +32,15 @@ def test_end_drift_sees_a_climb_the_aligned_ate_hides():
     assert abs(a["along_track_m"] + 0.3) < 1e-6 and abs(a["distance_m"] - 30) < 1e-6
     # a straight-line climb is a rotation away from the truth: the SE(3)-aligned ATE is a small fraction
     assert evaluate(gt, est, align="se3", assoc="interp").ape["rmse"] < 0.1 * d["end_error_m"]
+
+
+def test_drift_plot_from_an_origin_aligned_evaluation(tmp_path):
+    from lvio.tools.plots import plot_drift_from_start
+
+    t = np.linspace(0, 20, 201)
+    gt = _line(t, t[:, None] * np.array([1.0, 0, 0]))
+    est = _line(t, t[:, None] * np.array([1.0, 0, 0.05]))
+    res = evaluate(gt, est, align="origin", assoc="interp")
+    assert abs((res.est_aligned.p - res.gt.p)[-1, 2] - 1.0) < 1e-9  # what the plot shows as "vertical"
+    path = plot_drift_from_start(res, tmp_path / "drift.png")
+    assert path.stat().st_size > 10_000
