@@ -289,11 +289,9 @@ class FixedLagSmoother:
         (u . dv = 0 forces dv_z = 0.14 dv_x): +3.6 m of height over 60 m, ATE 0.19 m (0.03 m without)."""
         c = self.cfg
         accel = (v_pred - v_prev) / dt
-        speed = float(np.linalg.norm(v_pred))
-        cos_max = np.cos(np.radians(c.cruise_max_angle_deg))
         held = []
         for u in self._degenerate_translations(lidar, T):
-            if c.hold_travel_only and (speed < c.cruise_min_speed or abs(float(u @ v_pred)) < cos_max * speed):
+            if c.hold_travel_only and not self._along_travel(u, v_pred):
                 h.n_holds_off_travel += 1
                 continue
             a_u = abs(float(u @ accel))
@@ -314,15 +312,17 @@ class FixedLagSmoother:
         if est is None:
             h.cruise_note = why
             return
-        speed = float(np.linalg.norm(v_pred))
-        if speed < self.cfg.cruise_min_speed:
-            return
-        cos_max = np.cos(np.radians(self.cfg.cruise_max_angle_deg))
         for u in held:
-            along = float(u @ v_pred)
-            if abs(along) >= cos_max * speed:
-                pend.graph.add(velocity_along_prior_factor(V(k), u, np.sign(along) * est.speed, est.sigma))
+            if self._along_travel(u, v_pred):
+                sign = np.sign(float(u @ v_pred))
+                pend.graph.add(velocity_along_prior_factor(V(k), u, sign * est.speed, est.sigma))
                 h.cruise_speed = est.speed
+
+    def _along_travel(self, u: np.ndarray, v: np.ndarray) -> bool:
+        """Moving at >= cruise_min_speed with unit direction ``u`` within cruise_max_angle_deg of ``+-v``."""
+        speed = float(np.linalg.norm(v))
+        cos_max = np.cos(np.radians(self.cfg.cruise_max_angle_deg))
+        return speed >= self.cfg.cruise_min_speed and abs(float(u @ v)) >= cos_max * speed
 
     def _degenerate_translations(self, lidar: PoseProposal, T: np.ndarray) -> list[np.ndarray]:
         """World unit directions of the proposal's (mostly translational) degenerate directions."""
